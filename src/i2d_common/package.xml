@@ -1,0 +1,19 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>i2d_common</name>
+  <version>0.1.0</version>
+  <description>Shared ROS helpers of the Imagine-2-Drive stack: the loopback-only DDS profile and environment, image and time conversions, the node main() and stamp pairing.</description>
+  <maintainer email="dev@imagine-to-drive.invalid">imagine-to-drive developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,1 @@
+"""DiffDreamer: the video-diffusion world model, its training from rosbags, and the imagination service."""
