@@ -1,0 +1,154 @@
+"""``drive``: start the stack as separate processes, drive N episodes, print the metrics.
+
+The README's main job. It starts ``sim_bridge``, a planner (``rule_planner`` for now),
+``pid_follower`` and optionally ``bag_recorder`` with the loopback DDS settings on their own
+``ROS_DOMAIN_ID``, waits until the graph is connected, then for each episode calls ``sim/reset``
+and follows ``sim/status`` until the episode ends. A node that dies is reported with its output and
+the script exits non-zero; Ctrl-C shuts everything down cleanly.
+
+    drive --scenario s01_straight_day --episodes 2 --seed 0 --record runs/bags/demo
+
+Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` and ``<run-dir>/trajectories.png``
+keep them.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+import time
+from pathlib import Path
+
+from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
+
+from .processes import NodeDied, NodeSpec, Stack
+
+DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status',
+                         'sim/traffic', 'plan', 'cmd')
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog='drive', description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--scenario', default='s01_straight_day', help='scenario name (docs/scenarios.md)')
+    p.add_argument('--episodes', type=int, default=1, help='episodes to drive')
+    p.add_argument('--seed', type=int, default=0, help='seed of the first episode (+1 per episode)')
+    p.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
+    p.add_argument('--planner', choices=('rule',), default='rule',
+                   help="'rule': the privileged rule-based planner")
+    p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
+    p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
+    p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
+    p.add_argument('--camera-size', type=int, nargs=2, metavar=('W', 'H'), default=None)
+    p.add_argument('--ticks-per-policy-step', type=int, default=None)
+    p.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (default: a free one)')
+    p.add_argument('--run-dir', type=Path, default=None, help='logs and metrics (default runs/drive-<time>)')
+    p.add_argument('--connect-timeout', type=float, default=30.0, help='s to wait for the graph')
+    p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode at most')
+    p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
+    p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
+    return p.parse_args(argv)
+
+
+def stack_specs(args) -> list[NodeSpec]:
+    bridge = {'scenario': args.scenario, 'seed': args.seed, 'mode': args.mode,
+              'use_sim_time': False}
+    if args.camera_size:
+        bridge['camera_width'], bridge['camera_height'] = args.camera_size
+    if args.ticks_per_policy_step:
+        bridge['ticks_per_policy_step'] = args.ticks_per_policy_step
+    specs = [
+        NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters=bridge),
+        NodeSpec('i2d_policy', 'rule_planner', parameters={'use_sim_time': True}),
+        NodeSpec('i2d_control', 'pid_follower',
+                 parameters={'use_sim_time': True, 'lockstep': args.mode == 'lockstep'}),
+    ]
+    if args.record is not None:
+        specs.append(NodeSpec('i2d_sim_bridge', 'bag_recorder', parameters={
+            'output': str(args.record), 'storage': args.storage,
+            'topics': list(args.record_topics)}))
+    return specs
+
+
+def expected_subscriptions(args) -> list[tuple[str, str]]:
+    """(topic, subscribing node) pairs that must exist before the first episode starts."""
+    pairs = [('cmd', 'sim_bridge'), ('plan', 'sim_bridge'), ('plan', 'pid_follower'),
+             ('odom', 'pid_follower'), ('sim/status', 'pid_follower'),
+             ('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner'),
+             ('sim/status', 'drive'), ('odom', 'drive')]
+    if args.record is not None:
+        pairs += [(t, 'bag_recorder') for t in args.record_topics]
+    return pairs
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    domain = args.domain_id if args.domain_id is not None else free_domain_id()
+    apply_to_process(domain)
+    run_dir = args.run_dir or Path('runs') / f'drive-{_dt.datetime.now():%Y%m%d-%H%M%S}'
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if args.record is not None and Path(args.record).exists():
+        print(f'drive: {args.record} exists; choose a new --record path', file=sys.stderr)
+        return 2
+
+    import rclpy
+    from .drive_client import DriveClient, GraphTimeout
+
+    stack = Stack(stack_specs(args), ros_environment(domain), run_dir / 'logs')
+    print(f'drive: ROS_DOMAIN_ID={domain}, logs in {run_dir / "logs"}', flush=True)
+    stack.start()
+    rclpy.init()
+    client = DriveClient(stack)
+    code = 0
+    results = []
+    try:
+        t0 = time.monotonic()
+        client.wait_connected(expected_subscriptions(args), args.connect_timeout)
+        print(f'drive: graph connected in {time.monotonic() - t0:.1f} s', flush=True)
+        for i in range(args.episodes):
+            seed = args.seed + i
+            result = client.run_episode(args.scenario, seed, args.episode_timeout,
+                                        progress=not args.quiet)
+            results.append(result)
+            print(f'episode {i + 1}/{args.episodes}: {args.scenario} seed {seed}: '
+                  f'RC {100 * result.route_completion:.1f}% infractions {result.infractions} '
+                  f'return {result.episode_return:.2f} end {result.end_reason} '
+                  f'({result.steps} ticks in {result.wall_time:.1f} s, '
+                  f'{result.sim_time / max(result.wall_time, 1e-9):.1f}x real time, '
+                  f'lockstep timeouts {result.lockstep_timeouts})', flush=True)
+    except KeyboardInterrupt:
+        print('drive: interrupted, shutting down', file=sys.stderr)
+        code = 130
+    except NodeDied as exc:
+        print(f'drive: {exc}', file=sys.stderr)
+        code = 1
+    except (GraphTimeout, TimeoutError, RuntimeError) as exc:
+        print(f'drive: {exc}', file=sys.stderr)
+        code = 1
+    finally:
+        client.destroy_node()
+        rclpy.try_shutdown()
+        codes = stack.stop()
+        bad = {n: c for n, c in codes.items() if c not in (0, -2, 130, None)}
+        if bad and code == 0:
+            print(f'drive: nodes exited uncleanly: {bad}', file=sys.stderr)
+    if results:
+        from i2d_sim_bridge.metrics import format_table, summarize
+        summary = summarize(results)
+        print(format_table(results))
+        print('summary: ' + ', '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
+                                      for k, v in summary.items()))
+        (run_dir / 'metrics.json').write_text(json.dumps(
+            {'summary': summary, 'episodes': [r.as_dict() for r in results],
+             'args': {k: str(v) for k, v in vars(args).items()}}, indent=2))
+        if not args.no_plot:
+            client.plot_trajectories(run_dir / 'trajectories.png')
+        print(f'drive: metrics in {run_dir / "metrics.json"}')
+    if args.record is not None and code == 0:
+        print(f'drive: bag in {args.record}')
+    return code
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

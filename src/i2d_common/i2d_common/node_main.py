@@ -1,0 +1,47 @@
+"""The executable main() of every node: build it, spin it, shut down cleanly (STYLE.md tier 3)."""
+from __future__ import annotations
+
+import signal
+import sys
+from typing import Callable
+
+
+def _sigterm_as_interrupt(signum, frame):  # noqa: ARG001
+    raise KeyboardInterrupt
+
+
+def spin_node(make_node: Callable[[], object], args=None, multithreaded: bool = False,
+              num_threads: int = 2) -> int:
+    """rclpy.init, build the node, spin until Ctrl-C/SIGTERM/shutdown, then clean up.
+
+    SIGTERM is handled like Ctrl-C so that supervisors can stop a node gracefully (nodes that
+    own files, such as the bag recorder, close them in ``destroy_node``).
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    rclpy.init(args=sys.argv if args is None else args)
+    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    node = None
+    code = 0
+    try:
+        node = make_node()
+        if multithreaded:
+            executor = MultiThreadedExecutor(num_threads=num_threads)
+            executor.add_node(node)
+            executor.spin()
+        else:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception as exc:  # a node that cannot start says why and exits non-zero
+        print(f'[{getattr(node, "get_name", lambda: "node")()}] fatal: {exc}', file=sys.stderr)
+        code = 1
+        if node is None:
+            import traceback
+            traceback.print_exc()
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,277 @@
+"""Typed configuration of the DiffDreamer world model, one dataclass per component.
+
+Every dataclass validates itself on construction and converts to and from a plain dict (the form a
+checkpoint stores): `to_dict()` gives only ints, floats, strings, bools and lists;
+`from_dict()` rejects unknown and missing keys with a message that names them.
+
+Three presets:
+- `tiny()`: 16x16 frames and a few thousand parameters, for the unit tests (seconds).
+- `default()`: 64x64 pixel space, sized for this project's 2-core CPU (module docstring of
+  `world_model.py` has the measured numbers).
+- `large()`: a wider full-resolution network for a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value, or a stored configuration dict, is invalid."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+class _DictMixin:
+    """`to_dict()` / `from_dict()` for (nested) config dataclasses."""
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, _DictMixin):
+                v = v.to_dict()
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        if not isinstance(d, dict):
+            raise ConfigError(f'{cls.__name__}: expected a dict, got {type(d).__name__}')
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        missing = sorted(names - set(d))
+        if unknown or missing:
+            raise ConfigError(f'{cls.__name__}: unknown keys {unknown}, missing keys {missing}')
+        kwargs = {}
+        for name in names:
+            v = d[name]
+            t = hints[name]
+            if isinstance(t, type) and issubclass(t, _DictMixin):
+                v = t.from_dict(v)
+            elif typing.get_origin(t) is tuple and isinstance(v, (list, tuple)):
+                v = tuple(v)
+            kwargs[name] = v
+        return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class VideoUNetConfig(_DictMixin):
+    """The denoiser network: a per-frame 2-D U-Net with temporal layers across the frame axis."""
+
+    patch_size: int = 2
+    """Pixels per side folded into channels before the first conv (pixel-unshuffle); 1 = none."""
+    channels: tuple[int, ...] = (32, 64, 96)
+    """Channels of each resolution level; each level after the first halves the resolution."""
+    blocks_per_level: int = 1
+    """Residual blocks per level on the way down (and as many on the way up)."""
+    temporal_from_level: int = 1
+    """Levels with this index or deeper (lower resolution) get temporal layers; the middle always does."""
+    temporal_kind: str = 'attention'
+    """'attention' (self-attention over frames at each position) or 'conv' (1-D conv over frames)."""
+    temporal_heads: int = 4
+    """Attention heads of the temporal self-attention."""
+    temporal_kernel: int = 3
+    """Kernel size of the temporal 1-D convolution (temporal_kind = 'conv')."""
+    cond_dim: int = 128
+    """Width of the per-frame conditioning vector (noise level + waypoint + trajectory summary)."""
+    norm_groups: int = 8
+    """Groups of every GroupNorm; must divide every channel count."""
+    dropout: float = 0.0
+    """Dropout inside the residual blocks."""
+
+    def __post_init__(self) -> None:
+        _check(self.patch_size >= 1, 'unet.patch_size must be >= 1')
+        _check(len(self.channels) >= 1 and all(c > 0 for c in self.channels),
+               'unet.channels must be a non-empty list of positive ints')
+        _check(all(c % self.norm_groups == 0 for c in self.channels),
+               f'unet.norm_groups={self.norm_groups} must divide every channel count {self.channels}')
+        _check(self.blocks_per_level >= 1, 'unet.blocks_per_level must be >= 1')
+        _check(0 <= self.temporal_from_level <= len(self.channels),
+               'unet.temporal_from_level must lie in [0, len(channels)]')
+        _check(self.temporal_kind in ('attention', 'conv'),
+               "unet.temporal_kind must be 'attention' or 'conv'")
+        _check(all(c % self.temporal_heads == 0 for c in self.channels),
+               'unet.temporal_heads must divide every channel count')
+        _check(self.temporal_kernel % 2 == 1, 'unet.temporal_kernel must be odd')
+        _check(self.cond_dim > 0, 'unet.cond_dim must be > 0')
+        _check(0.0 <= self.dropout < 1.0, 'unet.dropout must lie in [0, 1)')
+
+
+@dataclass(frozen=True)
+class EDMConfig(_DictMixin):
+    """EDM preconditioning (Karras et al. 2022), training noise levels and the few-step sampler."""
+
+    sigma_data: float = 0.5
+    """Standard deviation of the data (frames scaled to [-1, 1]); sets c_skip, c_out, c_in."""
+    P_mean: float = -0.4
+    """Mean of ln(sigma) for training noise levels, sigma ~ logN(P_mean, P_std) (DIAMOND's value)."""
+    P_std: float = 1.2
+    """Standard deviation of ln(sigma) for training noise levels."""
+    sigma_min: float = 2e-3
+    """Smallest noise level of the sampler's schedule (the last step then goes to 0)."""
+    sigma_max: float = 5.0
+    """Largest noise level of the sampler's schedule; the sample starts as sigma_max * N(0, I)."""
+    rho: float = 7.0
+    """Exponent of the Karras sigma schedule."""
+    n_sampling_steps: int = 3
+    """Denoising steps per imagine call (DIAMOND: 3); each is one network call (Heun: two, but one on the last)."""
+    sampler: str = 'euler'
+    """'euler' (first order) or 'heun' (second order, ~2x the network calls)."""
+    guidance_scale: float = 1.0
+    """Classifier-free guidance on the trajectory (1 = off; needs traj dropout in training; 2x cost)."""
+
+    def __post_init__(self) -> None:
+        _check(self.sigma_data > 0, 'edm.sigma_data must be > 0')
+        _check(self.P_std > 0, 'edm.P_std must be > 0')
+        _check(0 < self.sigma_min < self.sigma_max, 'edm needs 0 < sigma_min < sigma_max')
+        _check(self.rho > 0, 'edm.rho must be > 0')
+        _check(self.n_sampling_steps >= 1, 'edm.n_sampling_steps must be >= 1')
+        _check(self.sampler in ('euler', 'heun'), "edm.sampler must be 'euler' or 'heun'")
+        _check(self.guidance_scale >= 0, 'edm.guidance_scale must be >= 0')
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig(_DictMixin):
+    """The NeRF-style Fourier embedding of the trajectory tau (H, 2) and its training dropout."""
+
+    n_frequencies: int = 6
+    """L: frequencies 2^k * pi for k < L; embedding width per waypoint = 2 * (1 + 2L)."""
+    coord_scale: tuple[float, float] = (0.1, 0.25)
+    """Multipliers applied to (x, y) in metres before the embedding (x = 1..9 m, |y| <~ 4.5 m -> ~[-1, 1])."""
+    dropout: float = 0.0
+    """Training only: probability of dropping a sample's whole trajectory (zeros); Vista uses 0.15."""
+
+    def __post_init__(self) -> None:
+        _check(self.n_frequencies >= 0, 'trajectory.n_frequencies must be >= 0')
+        _check(len(self.coord_scale) == 2, 'trajectory.coord_scale must have two entries (x, y)')
+        _check(0.0 <= self.dropout < 1.0, 'trajectory.dropout must lie in [0, 1)')
+
+    @property
+    def embed_dim(self) -> int:
+        """Width D of one waypoint's embedding."""
+        return 2 * (1 + 2 * self.n_frequencies)
+
+
+@dataclass(frozen=True)
+class RewardHeadConfig(_DictMixin):
+    """r_hat = MLP(s_hat, a): the reward head and the small fallback state encoder."""
+
+    state_dim: int = 32
+    """Width of the state s from the state encoder (the policy's encoder gives 32)."""
+    hidden: int = 128
+    """Hidden width of the reward MLP (two hidden layers)."""
+    fallback_encoder_channels: int = 16
+    """Base width of the internal conv encoder used when no state encoder is given."""
+
+    def __post_init__(self) -> None:
+        _check(self.state_dim > 0 and self.hidden > 0 and self.fallback_encoder_channels > 0,
+               'reward head widths must be > 0')
+
+
+@dataclass(frozen=True)
+class LossConfig(_DictMixin):
+    """Weights of L = L_diffusion + l1 * L_dynamics + l2 * L_structure + l3 * L_r."""
+
+    lambda_dynamics: float = 1.0
+    """l1. L_dynamics is the Delta-weighted extra term, so l1 = 1 reproduces Vista's a = 1 + Delta_n^2 loss."""
+    lambda_structure: float = 0.1
+    """l2. Weight of the high-pass structure preservation term (Vista: 0.1)."""
+    lambda_reward: float = 1.0
+    """l3. Weight of the reward regression term 1/2 (r_hat - r)^2."""
+
+    def __post_init__(self) -> None:
+        _check(min(self.lambda_dynamics, self.lambda_structure, self.lambda_reward) >= 0,
+               'loss weights must be >= 0')
+
+
+@dataclass(frozen=True)
+class WorldModelConfig(_DictMixin):
+    """The whole world model: frame geometry, clip layout and the component configs."""
+
+    image_height: int = 64
+    """Height of the camera frames (rgb8) in pixels."""
+    image_width: int = 64
+    """Width of the camera frames in pixels."""
+    past_frames: int = 5
+    """P: past frames in the context; the context is P past frames + the current one."""
+    horizon: int = 9
+    """H: future frames imagined per call, one policy step apart (= trajectory waypoints = rewards)."""
+    space: str = 'pixel'
+    """'pixel' (diffusion on the frames themselves). Only pixel space is implemented (see world_model.py)."""
+    unet: VideoUNetConfig = field(default_factory=VideoUNetConfig)
+    """The denoiser network."""
+    edm: EDMConfig = field(default_factory=EDMConfig)
+    """Preconditioning, training noise and sampler."""
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    """Fourier trajectory embedding."""
+    reward: RewardHeadConfig = field(default_factory=RewardHeadConfig)
+    """Reward head."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Loss weights."""
+
+    def __post_init__(self) -> None:
+        _check(self.past_frames >= 0, 'past_frames must be >= 0')
+        _check(self.horizon >= 1, 'horizon must be >= 1')
+        _check(self.space == 'pixel', "space must be 'pixel' (the latent variant was measured, not kept)")
+        div = self.unet.patch_size * 2 ** (len(self.unet.channels) - 1)
+        _check(self.image_height % div == 0 and self.image_width % div == 0,
+               f'image size {self.image_height}x{self.image_width} must be divisible by '
+               f'patch_size * 2^(levels-1) = {div}')
+
+    @property
+    def context_frames(self) -> int:
+        """P + 1: clean context frames (P past + the current one)."""
+        return self.past_frames + 1
+
+    @property
+    def clip_frames(self) -> int:
+        """P + 1 + H: frames in the denoiser's clip."""
+        return self.past_frames + 1 + self.horizon
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """(3, height, width) of one frame."""
+        return (3, self.image_height, self.image_width)
+
+    def replace(self, **changes: Any) -> 'WorldModelConfig':
+        """A copy with some top-level fields changed (dataclasses.replace)."""
+        return dataclasses.replace(self, **changes)
+
+
+def tiny() -> WorldModelConfig:
+    """Unit-test preset: 16x16 frames, P = 5, H = 9, a few thousand parameters."""
+    return WorldModelConfig(
+        image_height=16, image_width=16,
+        unet=VideoUNetConfig(patch_size=2, channels=(8, 16), blocks_per_level=1, temporal_from_level=1,
+                             temporal_heads=2, cond_dim=16, norm_groups=4),
+        trajectory=TrajectoryConfig(n_frequencies=2),
+        reward=RewardHeadConfig(state_dim=8, hidden=16, fallback_encoder_channels=4),
+    )
+
+
+def default() -> WorldModelConfig:
+    """CPU preset: 64x64 pixel space, 2x2 patches, channels (32, 64, 96), temporal attention at 16x16 and 8x8."""
+    return WorldModelConfig()
+
+
+def large() -> WorldModelConfig:
+    """GPU preset: full resolution (no patching), wider and deeper, temporal attention below 64x64."""
+    return WorldModelConfig(
+        unet=VideoUNetConfig(patch_size=1, channels=(64, 128, 256, 256), blocks_per_level=2,
+                             temporal_from_level=1, temporal_heads=8, cond_dim=256, norm_groups=32),
+        reward=RewardHeadConfig(hidden=256, fallback_encoder_channels=32),
+    )
+
+
+PRESETS = {'tiny': tiny, 'default': default, 'large': large}
+"""Preset name -> function returning a fresh WorldModelConfig."""
