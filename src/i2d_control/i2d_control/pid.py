@@ -1,8 +1,9 @@
 """A discrete PID controller (ROS-free core).
 
-``u = kp * e + ki * I + kd * D`` with ``I`` the integral of the error (clamped to
-``±integral_limit`` for anti-windup) and ``D`` the backward difference of the error (0 on the first
-step after construction or ``reset()``), the output clipped to ``±output_limit``.
+``u = kp * e + ki * I + kd * D`` with ``I`` the integral of the error (anti-windup: clamped to
+``±integral_limit``, and only accumulated while ``|e| <= integral_zone``) and ``D`` the backward
+difference of the error (0 on the first step after construction or ``reset()``); the output is
+clipped to ``±output_limit``.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ class PIDGains:
     """Anti-windup: the error integral is clamped to ±this (error unit-seconds), >= 0."""
     output_limit: float = math.inf
     """The output is clipped to ±this (output units), > 0."""
+    integral_zone: float = math.inf
+    """Anti-windup: the error is integrated only while |error| <= this (error units), >= 0."""
 
     def __post_init__(self) -> None:
         for name in ('kp', 'ki', 'kd'):
@@ -36,6 +39,8 @@ class PIDGains:
             raise ValueError(f'integral_limit must be >= 0, got {self.integral_limit!r}')
         if math.isnan(self.output_limit) or self.output_limit <= 0.0:
             raise ValueError(f'output_limit must be > 0, got {self.output_limit!r}')
+        if math.isnan(self.integral_zone) or self.integral_zone < 0.0:
+            raise ValueError(f'integral_zone must be >= 0, got {self.integral_zone!r}')
 
 
 class PID:
@@ -65,7 +70,8 @@ class PID:
             raise ValueError(f'error must be finite, got {error!r}')
         g = self.gains
         lim = g.integral_limit
-        self.integral = min(max(self.integral + error * dt, -lim), lim)
+        if abs(error) <= g.integral_zone:
+            self.integral = min(max(self.integral + error * dt, -lim), lim)
         derivative = 0.0 if self.prev_error is None else (error - self.prev_error) / dt
         self.prev_error = error
         u = g.kp * error + g.ki * self.integral + g.kd * derivative

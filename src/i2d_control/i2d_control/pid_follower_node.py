@@ -29,7 +29,7 @@ from i2d_common.params import ParamSpec, declare, validate_update
 from i2d_common.stamps import StampPairer, stamp_to_ns
 from i2d_interfaces.msg import StepStatus
 
-from .path_tracking import FollowerConfig, PathFollower, transform_path, validate_path
+from .path_tracking import FollowerConfig, PathFollower, validate_path
 
 QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                  depth=10, durability=DurabilityPolicy.VOLATILE)
@@ -61,6 +61,9 @@ class PidFollowerNode(Node):
         base = FollowerConfig()
         values = {s.name: declare(self, s, getattr(base, s.name)) for s in FOLLOWER_PARAMS}
         self.cfg = dataclasses.replace(base, **values)
+        problem = self.cfg.check()
+        if problem is not None:
+            raise ValueError(f'invalid follower parameters: {problem}')
         self.lockstep = declare(self, NODE_PARAMS[0], True)
         self.plan_wait_timeout = declare(self, NODE_PARAMS[1], 1.0)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -130,18 +133,17 @@ class PidFollowerNode(Node):
         self._last_stamp = stamp
         speed = float(odom.twist.twist.linear.x)
         pose_now = self._poses[stamp]
-        path_now = None
+        fresh = None
         if self._plan is not None:
             plan_stamp, points = self._plan
-            age = (stamp - plan_stamp) * 1e-9
             pose_then = self._poses.get(plan_stamp)
             if pose_then is None:
                 self._reject('plan stamp matches no odometry of this episode')
                 self._plan = None
-            elif age <= self.cfg.stale_after:
-                path_now = transform_path(points, pose_then, pose_now)
-        if path_now is not None:
-            v_cmd, w_cmd = self.follower.follow_path(path_now, speed, dt)
+            elif not self.follower.is_stale((stamp - plan_stamp) * 1e-9):
+                fresh = (points, pose_then)
+        if fresh is not None:
+            v_cmd, w_cmd = self.follower.follow_plan(fresh[0], fresh[1], pose_now, speed, dt)
         else:
             if status.step > 0 or self._plan is not None:
                 self.get_logger().warning('no fresh plan: holding the lane', throttle_duration_sec=2.0)
@@ -159,8 +161,12 @@ class PidFollowerNode(Node):
             return SetParametersResult(successful=False, reason=reason)
         changes = {p.name: p.value for p in params if hasattr(self.cfg, p.name)}
         if changes:
-            self.cfg = dataclasses.replace(self.cfg, **changes)
-            self.follower.cfg = self.cfg
+            new_cfg = dataclasses.replace(self.cfg, **changes)
+            problem = new_cfg.check()
+            if problem is not None:
+                return SetParametersResult(successful=False, reason=problem)
+            self.cfg = new_cfg
+            self.follower.cfg = new_cfg
         for p in params:
             if p.name == 'lockstep':
                 self.lockstep = bool(p.value)

@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
+from i2d_common.geometry import yaw_to_quaternion
+
 __all__ = [
     'ActionSpace',
     'DEFAULT_ACTION_SPACE',
     'waypoints_to_path',
     'path_to_waypoints',
-    'yaw_to_quaternion',
-    'quaternion_to_yaw',
 ]
 
 
@@ -241,17 +241,6 @@ class ActionSpace:
 
 DEFAULT_ACTION_SPACE = ActionSpace()
 """The paper's action space: H = 9, 11 bins over (-0.5, 0.5) m, dX = 1 m."""
-
-
-# ----------------------------------------------------------------- quaternions
-def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """Planar yaw (rad, counter-clockwise) -> quaternion (x, y, z, w)."""
-    return 0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)
-
-
-def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
-    """Quaternion (x, y, z, w) -> yaw (rad) about +z, in (-pi, pi]."""
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 # ------------------------------------------------------------------- nav_msgs

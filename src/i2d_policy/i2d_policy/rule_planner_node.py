@@ -58,9 +58,13 @@ class RulePlannerNode(Node):
             self.planner.reset()
         if not status.plan_due or status.terminated or status.truncated:
             return
-        bins = self.planner.plan(int(status.lane_index), int(status.lane_count),
-                                 float(status.lane_width), float(status.lane_offset),
-                                 float(status.heading_error), _traffic_array(traffic))
+        try:
+            bins = self.planner.plan(int(status.lane_index), int(status.lane_count),
+                                     float(status.lane_width), float(status.lane_offset),
+                                     float(status.heading_error), _traffic_array(traffic))
+        except ValueError as exc:  # inconsistent lane state: no plan (the follower holds the lane)
+            self.get_logger().warning(f'no plan for tick {status.step}: {exc}', throttle_duration_sec=2.0)
+            return
         waypoints = self.actions.bins_to_waypoints(bins)
         self.pub_plan.publish(waypoints_to_path(waypoints, Header(stamp=status.header.stamp, frame_id='base_link')))
         self.plans += 1

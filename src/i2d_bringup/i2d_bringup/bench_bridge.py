@@ -1,0 +1,127 @@
+"""Benchmark: lockstep throughput of the ROS graph against the bare ROS-free environment.
+
+Both sides do the same work per tick at the default camera size: step the simulator, render the
+camera, run the PID follower, and plan with the rule-based planner on every policy step. The bare
+side calls the cores in one loop; the ROS side runs sim_bridge, rule_planner and pid_follower as
+separate processes in lockstep. One run measures both, so the ratio is taken under the same load.
+
+    python -m i2d_bringup.bench_bridge [--scenario s01_straight_day] [--seconds 20] [--write FILE]
+
+Goal (issue 2): the ROS graph costs at most half of the bare throughput (ratio >= 0.5) and runs at
+least 3x faster than real time (>= 60 ticks/s at dt = 0.05 s).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import platform
+import time
+from pathlib import Path
+
+from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
+
+
+def bare_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float, int]:
+    """Ticks/s of env.step + render + follower + planner in one loop."""
+    from i2d_control.path_tracking import FollowerConfig, PathFollower, transform_path
+    from i2d_policy.actions import DEFAULT_ACTION_SPACE
+    from i2d_policy.rule_planner import RulePlanner
+    from i2d_sim_bridge.driving_env import DrivingEnv
+
+    env = DrivingEnv(scenario=scenario)
+    follower = PathFollower(FollowerConfig())
+    planner = RulePlanner()
+    _, status = env.reset(seed=seed)
+    plan = None
+    ticks = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        ego = env.ego
+        pose = (ego.x, ego.y, ego.yaw)
+        if status.plan_due:
+            bins = planner.plan(status.lane_index, status.lane_count, status.lane_width,
+                                status.lane_offset, status.heading_error, env.traffic_in_base_link())
+            plan = (DEFAULT_ACTION_SPACE.bins_to_waypoints(bins), pose)
+        path_now = transform_path(plan[0], plan[1], pose)
+        v, w = follower.follow_path(path_now, ego.speed, env.config.dt)
+        _, status = env.step(v, w, delta_y=float(plan[0][0, 1]))
+        ticks += 1
+        if status.terminated or status.truncated:
+            seed += 1
+            _, status = env.reset(seed=seed)
+            follower.reset()
+            planner.reset()
+    return ticks / (time.perf_counter() - t0), ticks
+
+
+def ros_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float, int, int]:
+    """Ticks/s of the lockstep ROS graph (separate processes), measured on sim/status."""
+    import tempfile
+
+    import rclpy
+    from i2d_interfaces.msg import StepStatus
+
+    from .drive_client import DriveClient
+    from .processes import NodeSpec, Stack
+
+    domain = free_domain_id()
+    apply_to_process(domain)
+    specs = [NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters={'scenario': scenario, 'auto_reset': True}),
+             NodeSpec('i2d_policy', 'rule_planner'),
+             NodeSpec('i2d_control', 'pid_follower')]
+    stack = Stack(specs, ros_environment(domain), Path(tempfile.mkdtemp(prefix='i2d-bench-')))
+    stack.start()
+    rclpy.init()
+    client = DriveClient(stack)
+    statuses = []
+    client.create_subscription(StepStatus, 'sim/status',
+                               lambda m: statuses.append((m.episode, m.lockstep_timeouts)), 100)
+    try:
+        client.wait_connected([('cmd', 'sim_bridge'), ('plan', 'sim_bridge'), ('plan', 'pid_follower'),
+                               ('odom', 'pid_follower'), ('sim/status', 'pid_follower'),
+                               ('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')], 30.0)
+        client.reset(scenario, seed)
+        while len(statuses) < 20:  # warm up
+            client._spin(0.01)
+        n0 = len(statuses)
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            client._spin(0.01)
+        elapsed = time.perf_counter() - t0
+        ticks = len(statuses) - n0
+        per_episode: dict[int, int] = {}
+        for episode, count in statuses:
+            per_episode[episode] = max(count, per_episode.get(episode, 0))
+        timeouts = sum(per_episode.values())
+    finally:
+        client.destroy_node()
+        rclpy.try_shutdown()
+        stack.stop()
+    return ticks / elapsed, ticks, timeouts
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--scenario', default='s01_straight_day')
+    p.add_argument('--seconds', type=float, default=20.0, help='measuring time per side')
+    p.add_argument('--write', type=Path, default=None, help='append the result (markdown) to this file')
+    args = p.parse_args(argv)
+    bare, bare_ticks = bare_throughput(args.scenario, args.seconds)
+    print(f'bare environment : {bare:7.1f} ticks/s ({bare_ticks} ticks)', flush=True)
+    ros, ros_ticks, timeouts = ros_throughput(args.scenario, args.seconds)
+    print(f'ROS graph        : {ros:7.1f} ticks/s ({ros_ticks} ticks, lockstep timeouts {timeouts})')
+    ratio = ros / bare
+    rtf = ros * 0.05
+    print(f'ratio ROS/bare   : {ratio:7.2f}   (goal >= 0.50)')
+    print(f'real-time factor : {rtf:7.2f}x  (goal >= 3x)')
+    if args.write:
+        line = (f'| {_dt.date.today()} | {platform.node()} ({platform.machine()}, '
+                f'{__import__("os").cpu_count()} cores) | {args.scenario} | {bare:.1f} | {ros:.1f} | '
+                f'{ratio:.2f} | {rtf:.2f}x | `python -m i2d_bringup.bench_bridge --seconds {args.seconds:g}` |\n')
+        with open(args.write, 'a') as f:
+            f.write(line)
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

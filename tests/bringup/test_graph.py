@@ -1,0 +1,151 @@
+"""The whole graph as separate processes: drive, determinism, recording, supervision, loopback."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from i2d_common.dds import free_domain_id, ros_environment
+
+SCENARIO = 'test_straight'
+
+
+def run_drive(tmp: Path, name: str, *extra: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', SCENARIO, '--episodes', '1',
+           '--seed', '3', '--quiet', '--no-plot', '--run-dir', str(tmp / name),
+           '--domain-id', str(free_domain_id()), *extra]
+    return subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True, timeout=timeout)
+
+
+def read_bag(path: Path) -> dict[str, list]:
+    from rosbags.highlevel import AnyReader
+
+    out: dict[str, list] = {}
+    with AnyReader([path]) as reader:  # no typestore: definitions come from the bag
+        for conn, _t, raw in reader.messages():
+            out.setdefault(conn.topic.lstrip('/'), []).append(reader.deserialize(raw, conn.msgtype))
+    return out
+
+
+@pytest.fixture(scope='module')
+def two_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('graph')
+    runs = []
+    for name in ('a', 'b'):
+        proc = run_drive(tmp, name, '--record', str(tmp / f'bag_{name}'))
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        metrics = json.loads((tmp / name / 'metrics.json').read_text())
+        runs.append((proc, metrics, read_bag(tmp / f'bag_{name}')))
+    return runs
+
+
+def test_lockstep_episode_completes_route(two_runs):
+    proc, metrics, _ = two_runs[0]
+    ep = metrics['episodes'][0]
+    assert ep['end_reason'] == 'route_complete', proc.stdout
+    assert ep['route_completion'] >= 0.999
+    assert ep['infractions'] == 0
+    assert ep['lockstep_timeouts'] == 0
+    assert ep['success']
+    assert 'RC 100.0%' in proc.stdout
+
+
+def test_bag_holds_every_message_published(two_runs):
+    _, metrics, bag = two_runs[0]
+    steps = metrics['episodes'][0]['steps']
+    # One message per tick (steps + the reset tick) on every tick topic.
+    for topic in ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status', 'sim/traffic'):
+        assert len(bag[topic]) == steps + 1, topic
+    statuses = bag['sim/status']
+    assert [s.step for s in statuses] == list(range(steps + 1))
+    # A command answered every tick but the last; a plan on every plan_due tick.
+    assert len(bag['cmd']) == steps
+    assert len(bag['plan']) == sum(s.plan_due for s in statuses)
+    stamps = [s.header.stamp.sec * 10**9 + s.header.stamp.nanosec for s in statuses]
+    assert all(b - a == 50_000_000 for a, b in zip(stamps, stamps[1:]))
+    img = bag['camera/image_raw'][0]
+    assert img.encoding == 'rgb8' and img.header.frame_id == 'camera'
+
+
+def test_same_seed_gives_identical_odometry(two_runs):
+    odom_a = [(m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.orientation.z)
+              for m in two_runs[0][2]['odom']]
+    odom_b = [(m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.orientation.z)
+              for m in two_runs[1][2]['odom']]
+    assert len(odom_a) > 100
+    assert odom_a == odom_b
+
+
+def test_dead_node_is_reported_and_exit_is_nonzero(tmp_path):
+    proc = run_drive(tmp_path, 'bad', '--scenario', 'no_such_scenario', '--connect-timeout', '20')
+    assert proc.returncode != 0
+    assert 'sim_bridge' in proc.stderr and 'no_such_scenario' in proc.stderr
+
+
+def _socket_inodes(pid: int) -> set[str]:
+    inodes = set()
+    for fd in Path(f'/proc/{pid}/fd').iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith('socket:['):
+            inodes.add(target[8:-1])
+    return inodes
+
+
+def _local_addresses(inodes: set[str]) -> list[tuple[str, str]]:
+    found = []
+    for proto in ('udp', 'udp6', 'tcp', 'tcp6'):
+        path = Path(f'/proc/net/{proto}')
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            cols = line.split()
+            if cols[9] in inodes:
+                found.append((proto, cols[1]))
+    return found
+
+
+def _is_loopback(proto: str, hexaddr: str) -> bool:
+    addr = hexaddr.split(':')[0]
+    if proto.endswith('6'):
+        return addr in ('00000000000000000000000001000000',) or addr.endswith('0100007F')
+    return addr.endswith('7F') or addr == '0100007F'  # little-endian 127.x.x.x
+
+
+def test_stack_listens_on_loopback_only(tmp_path):
+    import rclpy
+    from i2d_bringup.drive import expected_subscriptions, parse_args, stack_specs
+    from i2d_bringup.drive_client import DriveClient
+    from i2d_bringup.processes import Stack
+
+    domain = free_domain_id()
+    args = parse_args(['--scenario', SCENARIO, '--record', str(tmp_path / 'bag')])
+    stack = Stack(stack_specs(args), ros_environment(domain), tmp_path / 'logs')
+    old = os.environ.get('ROS_DOMAIN_ID')
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    stack.start()
+    rclpy.init()
+    client = DriveClient(stack)
+    try:
+        client.wait_connected(expected_subscriptions(args), 30.0)
+        pids = list(stack.pids().values()) + [os.getpid()]
+        addresses = []
+        for pid in pids:
+            addresses += [(pid, *a) for a in _local_addresses(_socket_inodes(pid))]
+        assert addresses, 'no sockets found'
+        bad = [a for a in addresses if not _is_loopback(a[1], a[2])]
+        assert not bad, f'sockets bound off loopback: {bad}'
+    finally:
+        client.destroy_node()
+        rclpy.try_shutdown()
+        stack.stop()
+        if old is None:
+            os.environ.pop('ROS_DOMAIN_ID', None)
+        else:
+            os.environ['ROS_DOMAIN_ID'] = old
