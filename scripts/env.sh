@@ -10,6 +10,8 @@ export PATH="$VIRTUAL_ENV/bin:$PATH"
 export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 # shellcheck disable=SC1091
 COLCON_TRACE= source "$_i2d_top/install/setup.bash"
+# The entry scripts (drive, topic) on PATH; the nodes stay under install/<pkg>/lib/<pkg>/.
+export PATH="$_i2d_top/install/i2d_bringup/lib/i2d_bringup:$PATH"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export FASTRTPS_DEFAULT_PROFILES_FILE="$_i2d_top/src/i2d_common/i2d_common/fastdds_loopback.xml"
 export FASTDDS_DEFAULT_PROFILES_FILE="$FASTRTPS_DEFAULT_PROFILES_FILE"

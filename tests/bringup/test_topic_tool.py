@@ -1,6 +1,7 @@
 """The `topic` CLI (list / echo / hz) against publishers in this process, and its ROS-free parts."""
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -8,10 +9,13 @@ import time
 
 import pytest
 
-from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
+from i2d_common.dds import MAX_DOMAIN_ID, apply_to_process, free_domain_id, ros_environment
 
-DOMAIN = free_domain_id()
-apply_to_process(DOMAIN)
+apply_to_process()  # the loopback DDS settings (conftest applied them too)
+# A domain of this module's own (passed explicitly to rclpy.init and the processes it starts), so
+# that the process-wide ROS_DOMAIN_ID the other test modules rely on stays as it is.
+DOMAIN = free_domain_id(
+    start=(int(os.environ.get('ROS_DOMAIN_ID', '100')) + 13) % (MAX_DOMAIN_ID + 1))
 
 import rclpy  # noqa: E402  (after the DDS settings)
 from rclpy.context import Context  # noqa: E402

@@ -5,7 +5,7 @@ camera, run the PID follower, and plan with the rule-based planner on every poli
 side calls the cores in one loop; the ROS side runs sim_bridge, rule_planner and pid_follower as
 separate processes in lockstep. One run measures both, so the ratio is taken under the same load.
 
-    python -m i2d_bringup.bench_bridge [--scenario s01_straight_day] [--seconds 20] [--write FILE]
+    python -m i2d_bringup.bench_bridge [--scenario day_straight] [--seconds 20] [--write FILE]
 
 Goal (issue 2): the ROS graph costs at most half of the bare throughput (ratio >= 0.5) and runs at
 least 3x faster than real time (>= 60 ticks/s at dt = 0.05 s).
@@ -102,7 +102,7 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float,
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    p.add_argument('--scenario', default='s01_straight_day')
+    p.add_argument('--scenario', default='day_straight')
     p.add_argument('--seconds', type=float, default=20.0, help='measuring time per side')
     p.add_argument('--write', type=Path, default=None, help='append the result (markdown) to this file')
     args = p.parse_args(argv)

@@ -6,7 +6,7 @@ The README's main job. It starts ``sim_bridge``, a planner (``rule_planner`` for
 and follows ``sim/status`` until the episode ends. A node that dies is reported with its output and
 the script exits non-zero; Ctrl-C shuts everything down cleanly.
 
-    drive --scenario s01_straight_day --episodes 2 --seed 0 --record runs/bags/demo
+    drive --scenario day_straight --episodes 2 --seed 0 --record runs/bags/demo
 
 Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` and ``<run-dir>/trajectories.png``
 keep them.
@@ -31,7 +31,7 @@ DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog='drive', description=__doc__.split('\n\n')[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument('--scenario', default='s01_straight_day', help='scenario name (docs/scenarios.md)')
+    p.add_argument('--scenario', default='day_straight', help='scenario name (docs/scenarios.md)')
     p.add_argument('--episodes', type=int, default=1, help='episodes to drive')
     p.add_argument('--seed', type=int, default=0, help='seed of the first episode (+1 per episode)')
     p.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')

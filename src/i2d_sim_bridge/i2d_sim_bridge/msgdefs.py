@@ -43,7 +43,7 @@ class MessageDefinition:
     source: str
     """Where it came from: ``'ament'`` (installed .msg/.json files) or ``'rosbags'`` (typestore)."""
     rosbags_compatible: bool = True
-    """rosbags computes the same hash from ``text`` (``AnyReader`` checks it when it opens a bag)."""
+    """rosbags computes the same hash from ``text`` (``AnyReader`` checks it on open)."""
 
 
 def normalize_msgtype(name: str) -> str:
@@ -91,7 +91,8 @@ class MessageDefinitions:
         if found is None:
             found = self._from_ament(msgtype) or self._from_rosbags(msgtype)
             if found is None:
-                searched = ', '.join(str(p) for p in self.prefixes) or '(AMENT_PREFIX_PATH is empty)'
+                searched = (', '.join(str(p) for p in self.prefixes)
+                            or '(AMENT_PREFIX_PATH is empty)')
                 raise DefinitionError(
                     f'no definition for {msgtype}: no share/<pkg>/msg/<Name>.msg under {searched} '
                     'and not in the rosbags ROS 2 Jazzy typestore')
