@@ -8,6 +8,7 @@ from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from i2d_common.stamps import ns_to_stamp, stamp_to_ns
 from i2d_interfaces.msg import StepStatus
@@ -23,7 +24,7 @@ class Rig:
         from i2d_control.pid_follower_node import PidFollowerNode, QOS
 
         self.follower = PidFollowerNode(context=ctx, parameter_overrides=[
-            __import__('rclpy').parameter.Parameter('lockstep', value=lockstep)])
+            Parameter('lockstep', value=lockstep), Parameter('plan_wait_timeout', value=30.0)])
         self.peer = Node('fake_bridge', context=ctx)
         self.pub_odom = self.peer.create_publisher(Odometry, 'odom', QOS)
         self.pub_status = self.peer.create_publisher(StepStatus, 'sim/status', QOS)
@@ -35,7 +36,7 @@ class Rig:
         self.ex.add_node(self.peer)
         assert spin_until(self.ex, lambda: self.pub_odom.get_subscription_count() > 0
                           and self.pub_plan.get_subscription_count() > 0
-                          and self.peer.count_publishers('cmd') > 0, 10)
+                          and self.peer.count_publishers("cmd") > 0, 30)
 
     def tick(self, step: int, y: float = 0.0, plan_due: bool = False, lane_offset: float = 0.0):
         stamp = ns_to_stamp((step + 1) * TICK)

@@ -27,7 +27,7 @@ def rig(ros_context):
     ex.add_node(planner)
     ex.add_node(peer)
     assert spin_until(ex, lambda: all(p.get_subscription_count() for p in pubs)
-                      and peer.count_publishers('plan') > 0, 10)
+                      and peer.count_publishers('plan') > 0, 30)
     yield ex, pubs, plans
     ex.shutdown()
     planner.destroy_node()

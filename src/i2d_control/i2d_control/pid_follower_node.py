@@ -105,7 +105,8 @@ class PidFollowerNode(Node):
         odom, status = msgs['odom'], msgs['status']
         if status.step == 0:  # a new episode: earlier plans and poses belong to the last one
             self._poses.clear()
-            self._plan = None
+            if self._plan is not None and self._plan[0] != stamp:
+                self._plan = None  # (a plan for this very tick may have arrived first: keep it)
             self._pending = None
             self.follower.reset()
             self._last_stamp = None

@@ -8,17 +8,23 @@ over the horizon with the bins as channels (Janner et al., "Planning with Diffus
   FiLM input is ``[step embedding, s_t]``; the step embedding is sinusoidal(t) -> MLP. Diffuser
   only adds a time embedding and conditions by inpainting; conditioning on the state needs FiLM
   (per-channel scale and shift), as DPPO's Unet1D does (NOTES.md section 6);
-- one level per entry of ``dim_mults``: two residual blocks then a strided-conv Downsample1d
-  (none after the last level); two middle blocks; the mirror image with skip concatenations and
-  transposed-conv Upsample1d; a final Conv1dBlock and 1x1 conv back to ``n_bins`` channels.
+- one level per entry of ``dim_mults``: ``blocks_per_level`` (2) residual blocks then a
+  strided-conv Downsample1d (none after the last level); ``mid_blocks`` (2) middle blocks; the
+  mirror image with skip concatenations and transposed-conv Upsample1d; a final Conv1dBlock and a
+  1x1 conv back to ``n_bins`` channels.
 
 H = 9 does not halve cleanly: the input is zero-padded on the right to the next multiple of
-``2 ** (levels - 1)`` (9 -> 12 with three levels) and the output is cropped back.
+``2 ** (levels - 1)`` (9 -> 10 with the default two levels, 12 with three, 16 with four) and the
+output is cropped back.
 
-The FiLM parameters depend only on (t, s_t), not on the noisy plan, so :meth:`UNet1D.film`
-computes them for every block in one call and :meth:`UNet1D.forward_with_film` reuses them: the
-sampler computes the FiLM of all K denoising steps at once before its loop, which removes the
-per-step embedding MLPs from the latency-critical path.
+Latency (K = 50 calls per plan; the per-op overhead, not FLOPs, dominates at batch 1). The FiLM
+parameters depend only on (t, s_t), not on the noisy plan, so :meth:`UNet1D.film` computes them
+for every block in one call and :meth:`UNet1D.forward_with_film` reuses them: the sampler computes
+the FiLM of all K steps at once before its loop. Measured on the 2-core CPU of NOTES.md section 7
+(1 thread, K = 50, batch 1, eager / traced+frozen; ``python -m i2d_policy.bench_dpa``):
+dim 32, mults (1, 2, 4) (1.09 M parameters): 72 / 45 ms; (1, 2) (the default, 0.29 M): 34 / 20 ms;
+(1, 2) with one block per level and one middle block (0.16 M): 20 / 12 ms. Batch 64: 326 / 307 ms
+for the default.
 """
 from __future__ import annotations
 
@@ -42,8 +48,14 @@ class UNet1DConfig:
     """Size of the conditioning state s_t."""
     dim: int = 32
     """Channels of the first level; level j has ``dim * dim_mults[j]``."""
-    dim_mults: tuple[int, ...] = (1, 2, 4)
-    """Channel multipliers per level; ``len(dim_mults) - 1`` down/upsamplings (Diffuser: (1, 2, 4, 8))."""
+    dim_mults: tuple[int, ...] = (1, 2)
+    """Channel multipliers per level; ``len(dim_mults) - 1`` down/upsamplings. Diffuser uses (1, 2, 4, 8)
+    for horizons of 32+; H = 9 gets two levels (9 -> 10 -> 5), which halves the sampler's latency
+    against three (module docstring)."""
+    blocks_per_level: int = 2
+    """Residual blocks per down and per up level (Diffuser: 2)."""
+    mid_blocks: int = 2
+    """Residual blocks at the lowest resolution (Diffuser: 2)."""
     kernel_size: int = 5
     """Temporal kernel of the convolutions."""
     n_groups: int = 8
@@ -57,6 +69,9 @@ class UNet1DConfig:
             raise ValueError('dim_mults must have at least one level')
         if self.kernel_size % 2 != 1:
             raise ValueError(f'kernel_size must be odd, got {self.kernel_size}')
+        if self.blocks_per_level < 1 or self.mid_blocks < 0:
+            raise ValueError(f'need blocks_per_level >= 1 and mid_blocks >= 0, got '
+                             f'{self.blocks_per_level}, {self.mid_blocks}')
 
     @property
     def padded_horizon(self) -> int:
@@ -81,13 +96,23 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
-class Conv1dBlock(nn.Sequential):
-    """Conv1d + GroupNorm + Mish, length preserving."""
+class Conv1dBlock(nn.Module):
+    """Conv1d + GroupNorm + Mish, length preserving.
+
+    ``forward`` calls the three ops directly instead of three submodules: the same maths, but the
+    per-call Python overhead matters at batch 1 (K = 50 calls of the whole U-Net per plan).
+    """
 
     def __init__(self, c_in: int, c_out: int, kernel: int, n_groups: int) -> None:
-        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2),
-                         nn.GroupNorm(_groups(c_out, n_groups), c_out),
-                         nn.Mish())
+        super().__init__()
+        self.conv = nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2)
+        self.norm = nn.GroupNorm(_groups(c_out, n_groups), c_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C_in, L) -> (B, C_out, L)
+        conv, norm = self.conv, self.norm
+        h = torch.conv1d(x, conv.weight, conv.bias, 1, conv.padding)
+        h = torch.group_norm(h, norm.num_groups, norm.weight, norm.bias, norm.eps)
+        return F.mish(h)
 
 
 class ResidualBlock(nn.Module):
@@ -106,11 +131,25 @@ class ResidualBlock(nn.Module):
         p = self.film(emb)
         return torch.cat([p[:, : self.out_channels] + 1.0, p[:, self.out_channels:]], dim=1)
 
-    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        """x (B, C_in, L), film (B, 2 * C_out) -> (B, C_out, L)."""
-        scale, shift = film[:, :, None].chunk(2, dim=1)  # (B, C_out, 1) each
+    def forward(self, x: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """x (B, C_in, L), scale = 1 + s and shift (B, C_out, 1) -> (B, C_out, L)."""
         h = torch.addcmul(shift, self.block1(x), scale)  # FiLM: h * (1 + s) + b
         return self.block2(h) + self.skip(x)
+
+
+class Level(nn.Module):
+    """Residual blocks at one resolution, then a resampling layer (or identity)."""
+
+    def __init__(self, blocks: list[ResidualBlock], resample: nn.Module) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList(blocks)
+        self.resample = resample
+
+    def run(self, h: torch.Tensor, films) -> torch.Tensor:
+        """Apply the blocks, taking each one's (1 + scale, shift) from the ``films`` iterator."""
+        for block in self.blocks:
+            h = block(h, next(films), next(films))
+        return h
 
 
 class UNet1D(nn.Module):
@@ -125,30 +164,29 @@ class UNet1D(nn.Module):
         emb_dim = e + cfg.cond_dim
 
         dims = [cfg.n_bins] + [cfg.dim * m for m in cfg.dim_mults]
-        n_levels = len(cfg.dim_mults)
+        n_levels, n_res = len(cfg.dim_mults), cfg.blocks_per_level
+
+        def res(c_in: int, c_out: int) -> ResidualBlock:
+            return ResidualBlock(c_in, c_out, emb_dim, k, g)
+
         self.downs = nn.ModuleList()
         for j, (c_in, c_out) in enumerate(zip(dims[:-1], dims[1:])):
             last = j == n_levels - 1
-            self.downs.append(nn.ModuleList([
-                ResidualBlock(c_in, c_out, emb_dim, k, g),
-                ResidualBlock(c_out, c_out, emb_dim, k, g),
-                nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
-            ]))
+            blocks = [res(c_in, c_out)] + [res(c_out, c_out) for _ in range(n_res - 1)]
+            self.downs.append(Level(blocks, nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+                                    if not last else nn.Identity()))
         c_mid = dims[-1]
-        self.mid1 = ResidualBlock(c_mid, c_mid, emb_dim, k, g)
-        self.mid2 = ResidualBlock(c_mid, c_mid, emb_dim, k, g)
+        self.mid = Level([res(c_mid, c_mid) for _ in range(cfg.mid_blocks)], nn.Identity())
         self.ups = nn.ModuleList()
         for c_in, c_out in reversed(list(zip(dims[1:-1], dims[2:]))):
-            # c_out is the deeper width coming up, c_in the width of the level we return to
-            self.ups.append(nn.ModuleList([
-                ResidualBlock(2 * c_out, c_in, emb_dim, k, g),
-                ResidualBlock(c_in, c_in, emb_dim, k, g),
-                nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1),
-            ]))
+            # c_out: the deeper width coming up (and of its skip), c_in: the width it returns to
+            blocks = [res(2 * c_out, c_in)] + [res(c_in, c_in) for _ in range(n_res - 1)]
+            self.ups.append(Level(blocks, nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)))
         self.final = nn.Sequential(Conv1dBlock(dims[1], dims[1], k, g), nn.Conv1d(dims[1], cfg.n_bins, 1))
 
         self.res_blocks = [m for m in self.modules() if isinstance(m, ResidualBlock)]
-        self.film_sizes = [2 * b.out_channels for b in self.res_blocks]
+        # (1 + scale, shift) of each block, in module order: the split sizes of the flat FiLM vector
+        self.film_sizes = [c for b in self.res_blocks for c in (b.out_channels, b.out_channels)]
 
     # --------------------------------------------------------------- FiLM
     def film(self, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -161,23 +199,23 @@ class UNet1D(nn.Module):
 
     def forward_with_film(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         """x (B, H, n_bins), film (B, F) from :meth:`film` -> eps (B, H, n_bins)."""
-        films = iter(torch.split(film, self.film_sizes, dim=1))
+        films = iter(torch.split(film[:, :, None], self.film_sizes, dim=1))  # (B, C_j, 1) each
         h_len = self.cfg.horizon
         h = x.transpose(1, 2)  # (B, n_bins, H)
         pad = self.cfg.padded_horizon - h_len
         if pad:
             h = F.pad(h, (0, pad))  # (B, n_bins, Hp)
         skips = []
-        for res1, res2, down in self.downs:
-            h = res2(res1(h, next(films)), next(films))
+        for level in self.downs:
+            h = level.run(h, films)
             skips.append(h)
-            h = down(h)
-        h = self.mid2(self.mid1(h, next(films)), next(films))
-        skips.pop()  # the deepest level is not upsampled into
-        for res1, res2, up in self.ups:
-            h = torch.cat([h, skips.pop()], dim=1)
-            h = res2(res1(h, next(films)), next(films))
-            h = up(h)
+            h = level.resample(h)  # (B, C_j, L / 2) except after the last level
+        h = self.mid.run(h, films)
+        # As in Diffuser: each up level joins the skip of the level it starts at (deepest first);
+        # the first level's skip is left unused, its resolution is reached by the last upsample.
+        for level in self.ups:
+            h = level.run(torch.cat([h, skips.pop()], dim=1), films)
+            h = level.resample(h)  # (B, C_j, 2 L)
         h = self.final(h)  # (B, n_bins, Hp)
         return h[:, :, :h_len].transpose(1, 2)  # (B, H, n_bins)
 

@@ -1,0 +1,362 @@
+"""PPO over the denoising MDP (Imagine-2-Drive section III-C, DPPO's recipe; tensors only).
+
+Every environment step ``t`` runs a K-step denoising chain; each of the last ``K'`` denoising
+steps is an action of the denoising MDP with the Gaussian policy of
+:meth:`~i2d_policy.ddim.DDIMSampler.step_distribution`. The environment reward arrives only after
+the last step, so every denoising step of env step ``t`` shares the env-step advantage ``A_t``,
+discounted by ``gamma_denoise ** (K' - 1 - j)`` for fine-tuned step ``j`` (DPPO).
+
+Advantages (:func:`compute_advantages`):
+
+- ``'td0'`` (the paper, eq. for A): ``A_t = R_t - V(s_t)`` with ``R_t`` the discounted return-to-go
+  of the rollout, bootstrapped with ``V'(s_{t+1})`` where the rollout is cut without termination;
+- ``'gae'`` (option): generalised advantage estimation with ``lambda``.
+
+The value is trained with the TD(0) loss of the paper, ``1/2 (r + gamma V'(s') - V(s))^2``, where
+``V'`` is the value at collection time (``value_target='rollout'``: the batch's ``next_values``,
+i.e. a target network refreshed once per iteration) or the current value head, detached
+(``'current'``).
+
+Who does what: the caller collects a :class:`RolloutBatch` (states, chains and log-probs from
+``sampler.sample(..., return_chain=True)``, rewards, dones, next-state values) in the simulator or
+in the world model; :func:`ppo_update` runs the epochs of minibatch updates over
+(env step, denoising step) pairs and returns its logs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+from torch import nn
+
+from .ddim import DDIMSampler
+
+
+@dataclass
+class PPOConfig:
+    """Settings of the DPA's PPO update."""
+
+    lr_policy: float = 1e-4
+    """Adam learning rate of the U-Net (and of the encoder when ``train_encoder``)."""
+    lr_value: float = 1e-3
+    """Adam learning rate of the value head."""
+    n_epochs: int = 5
+    """Passes over the batch per update."""
+    minibatch_size: int = 256
+    """(env step, denoising step) pairs per gradient step."""
+    clip_ratio: float = 0.01
+    """PPO clip epsilon (with the exponential schedule: its value at the last denoising step)."""
+    clip_schedule: str = 'constant'
+    """'constant', or 'exponential' (DPPO): from clip_ratio_base at the noisiest fine-tuned step to clip_ratio at the last."""
+    clip_ratio_base: float = 1e-3
+    """Clip epsilon at the noisiest fine-tuned step for the exponential schedule."""
+    clip_rate: float = 3.0
+    """Growth rate of the exponential clip schedule."""
+    gamma: float = 0.99
+    """Discount of environment steps."""
+    gamma_denoise: float = 0.99
+    """Discount across the denoising steps of one env step: step j gets gamma_denoise ** (K' - 1 - j)."""
+    advantage: str = 'td0'
+    """'td0' (the paper: return-to-go minus V(s)) or 'gae'."""
+    gae_lambda: float = 0.95
+    """Lambda of GAE."""
+    ft_steps: int = 0
+    """Number K' of last denoising steps fine-tuned (0 = all K); must match the batch's chains."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip per optimizer; <= 0 disables."""
+    value_coef: float = 0.5
+    """Weight of the value loss in the summed loss (matters when parameters are shared)."""
+    normalize_advantages: bool = True
+    """Standardise the env-step advantages of the batch."""
+    value_target: str = 'rollout'
+    """V' of the TD(0) target: 'rollout' (the batch's next_values) or 'current' (value head now, detached; needs next_states)."""
+    target_kl: float = 0.0
+    """Stop the epochs early when an epoch's mean approx KL exceeds this; <= 0 disables."""
+    train_encoder: bool = False
+    """Recompute s_t from the batch's frames with gradients (the encoder must be deterministic: eval mode)."""
+
+    def __post_init__(self) -> None:
+        if self.clip_schedule not in ('constant', 'exponential'):
+            raise ValueError(f"clip_schedule must be 'constant' or 'exponential', got {self.clip_schedule!r}")
+        if self.advantage not in ('td0', 'gae'):
+            raise ValueError(f"advantage must be 'td0' or 'gae', got {self.advantage!r}")
+        if self.value_target not in ('rollout', 'current'):
+            raise ValueError(f"value_target must be 'rollout' or 'current', got {self.value_target!r}")
+        if self.minibatch_size < 1 or self.n_epochs < 1:
+            raise ValueError('minibatch_size and n_epochs must be >= 1')
+
+
+@dataclass
+class RolloutBatch:
+    """One rollout, per environment step ``t`` (T steps) of ``E`` parallel environments.
+
+    Leading dims are (T, E); a single environment may pass (T, ...) and gets E = 1.
+    """
+
+    states: torch.Tensor
+    """(T, E, state_dim) the states s_t the chains were conditioned on."""
+    chains: torch.Tensor
+    """(T, E, K'+1, H, n_bins) the last K'+1 chain entries (from x before the first fine-tuned step to the plan)."""
+    log_probs: torch.Tensor
+    """(T, E, K') log-probs of the fine-tuned steps at collection time."""
+    rewards: torch.Tensor
+    """(T, E) reward of the env step (the sum of its ticks' rewards)."""
+    dones: torch.Tensor
+    """(T, E) the episode terminated after this step (no bootstrap)."""
+    next_values: torch.Tensor
+    """(T, E) V'(s_{t+1}) at collection time (ignored where done)."""
+    truncateds: torch.Tensor | None = None
+    """(T, E) the episode was cut after this step without terminating (time limit): bootstrap, then restart."""
+    next_states: torch.Tensor | None = None
+    """(T, E, state_dim) s_{t+1}; needed by value_target='current'."""
+    frames: torch.Tensor | None = None
+    """(T, E, P+1, 3, H, W) the frames of s_t; needed by train_encoder."""
+    eta: float | None = None
+    """DDIM eta the chains were sampled with (None: the sampler's cfg.eta)."""
+
+    def __post_init__(self) -> None:
+        if self.rewards.ndim == 1:  # one environment: add E = 1
+            for f in fields(self):
+                v = getattr(self, f.name)
+                if isinstance(v, torch.Tensor):
+                    setattr(self, f.name, v.unsqueeze(1))
+        t, e = self.rewards.shape
+        for name in ('states', 'chains', 'log_probs', 'dones', 'next_values', 'truncateds',
+                     'next_states', 'frames'):
+            v = getattr(self, name)
+            if v is not None and tuple(v.shape[:2]) != (t, e):
+                raise ValueError(f'{name} has leading shape {tuple(v.shape[:2])}, rewards {(t, e)}')
+        if self.chains.shape[2] != self.log_probs.shape[2] + 1:
+            raise ValueError(f'chains hold {self.chains.shape[2]} entries for {self.log_probs.shape[2]} '
+                             'log-probs: need K\'+1 entries for K\' steps')
+
+    @classmethod
+    def from_predictions(cls, predictions: list[dict[str, torch.Tensor]], rewards: torch.Tensor,
+                         dones: torch.Tensor, next_values: torch.Tensor, n_ft_steps: int | None = None,
+                         eta: float | None = None, **extra: torch.Tensor) -> 'RolloutBatch':
+        """Stack T outputs of ``actor.predict_action(state=..., eta=..., return_chain=True)``
+        (each for the E environments) into a batch, keeping the last ``n_ft_steps`` (default all)
+        denoising steps. ``rewards`` / ``dones`` / ``next_values`` are (T, E); ``extra`` passes
+        truncateds / next_states / frames."""
+        if not predictions or 'chain' not in predictions[0]:
+            raise ValueError('need predict_action outputs made with return_chain=True')
+        k = predictions[0]['log_probs'].shape[1]
+        n = k if n_ft_steps is None else int(n_ft_steps)
+        if not 1 <= n <= k:
+            raise ValueError(f'n_ft_steps must be in [1, {k}], got {n}')
+        return cls(states=torch.stack([p['state'] for p in predictions]),
+                   chains=torch.stack([p['chain'][:, -(n + 1):] for p in predictions]),
+                   log_probs=torch.stack([p['log_probs'][:, -n:] for p in predictions]),
+                   rewards=rewards, dones=dones, next_values=next_values, eta=eta, **extra)
+
+    @property
+    def n_env_steps(self) -> int:
+        return self.rewards.numel()
+
+    @property
+    def n_ft_steps(self) -> int:
+        """K', the number of fine-tuned denoising steps."""
+        return self.log_probs.shape[2]
+
+
+def compute_advantages(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor,
+                       dones: torch.Tensor, truncateds: torch.Tensor | None = None,
+                       gamma: float = 0.99, mode: str = 'td0',
+                       gae_lambda: float = 0.95) -> tuple[torch.Tensor, torch.Tensor]:
+    """Advantages and returns of a rollout, all (T, E) (or (T,)).
+
+    ``values`` = V(s_t) now; ``next_values`` = V'(s_{t+1}) (used where the return has to be
+    bootstrapped: the last step of the rollout and truncated steps, and by GAE's TD residuals).
+    ``mode='td0'``: A = R - V with R the discounted return-to-go; ``'gae'``: GAE(lambda), R = A + V.
+    """
+    squeeze = rewards.ndim == 1
+    if squeeze:
+        rewards, values, next_values, dones = (x[:, None] for x in (rewards, values, next_values, dones))
+        truncateds = truncateds[:, None] if truncateds is not None else None
+    rewards, values, next_values = rewards.float(), values.float(), next_values.float()
+    notdone = 1.0 - dones.float()
+    cut = torch.zeros_like(notdone) if truncateds is None else truncateds.float()
+    cut = cut.clone()
+    cut[-1] = 1.0  # the rollout ends: nothing to continue from
+    n_steps = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    ret = torch.zeros_like(rewards)
+    if mode == 'td0':
+        running = torch.zeros_like(rewards[0])
+        for t in reversed(range(n_steps)):
+            follow = cut[t] * next_values[t] + (1.0 - cut[t]) * running
+            running = rewards[t] + gamma * notdone[t] * follow
+            ret[t] = running
+        adv = ret - values
+    elif mode == 'gae':
+        running = torch.zeros_like(rewards[0])
+        for t in reversed(range(n_steps)):
+            delta = rewards[t] + gamma * notdone[t] * next_values[t] - values[t]
+            running = delta + gamma * gae_lambda * notdone[t] * (1.0 - cut[t]) * running
+            adv[t] = running
+        ret = adv + values
+    else:
+        raise ValueError(f"mode must be 'td0' or 'gae', got {mode!r}")
+    if squeeze:
+        return adv[:, 0], ret[:, 0]
+    return adv, ret
+
+
+def clip_ratios(cfg: PPOConfig, n_ft_steps: int) -> torch.Tensor:
+    """(K',) clip epsilon of each fine-tuned step j (0 = noisiest)."""
+    if cfg.clip_schedule == 'constant' or n_ft_steps == 1:
+        return torch.full((n_ft_steps,), cfg.clip_ratio)
+    x = torch.arange(n_ft_steps, dtype=torch.float64) / (n_ft_steps - 1)
+    grow = (torch.exp(cfg.clip_rate * x) - 1) / (math.exp(cfg.clip_rate) - 1)
+    return (cfg.clip_ratio_base + (cfg.clip_ratio - cfg.clip_ratio_base) * grow).float()
+
+
+def make_optimizers(actor: nn.Module, cfg: PPOConfig) -> dict[str, torch.optim.Optimizer]:
+    """Adam for the policy (U-Net, plus the encoder's trainable part if train_encoder) and the value head."""
+    policy = list(actor.unet.parameters())
+    if cfg.train_encoder:
+        policy += [p for p in actor.encoder.parameters() if p.requires_grad]
+    return {'policy': torch.optim.Adam(policy, lr=cfg.lr_policy),
+            'value': torch.optim.Adam(actor.value.parameters(), lr=cfg.lr_value)}
+
+
+def _plain(t: torch.Tensor | None, device: torch.device, dtype: torch.dtype | None = None) -> torch.Tensor | None:
+    """On ``device`` and usable by autograd (tensors made under inference_mode are cloned)."""
+    if t is None:
+        return None
+    t = t.to(device=device, dtype=dtype) if dtype is not None else t.to(device)
+    return t.clone() if t.is_inference() else t
+
+
+def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
+    var = target.var()
+    return float('nan') if var <= 0 else float(1 - (target - pred).var() / var)
+
+
+def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg: PPOConfig,
+               optimizers: dict[str, torch.optim.Optimizer] | torch.optim.Optimizer,
+               generator: torch.Generator | None = None) -> dict[str, float]:
+    """Run the PPO epochs on one rollout; returns the logs (means over minibatches unless named first_*).
+
+    ``actor`` needs ``unet`` (eps network), ``value`` (V: (N, state_dim) -> (N,)) and, for
+    train_encoder, ``encoder``. ``optimizers``: from :func:`make_optimizers` (or one optimizer
+    over everything). Minibatches are drawn from all (env step, fine-tuned denoising step) pairs.
+    """
+    opts = list(optimizers.values()) if isinstance(optimizers, dict) else [optimizers]
+    device = next(actor.parameters()).device
+    k_total, k_ft = sampler.n_steps, batch.n_ft_steps
+    if cfg.ft_steps and cfg.ft_steps != k_ft:
+        raise ValueError(f'cfg.ft_steps={cfg.ft_steps} but the batch holds {k_ft} denoising steps')
+    if k_ft > k_total:
+        raise ValueError(f'the batch holds {k_ft} denoising steps, the sampler runs only {k_total}')
+    if cfg.value_target == 'current' and batch.next_states is None:
+        raise ValueError("value_target='current' needs batch.next_states")
+    if cfg.train_encoder and batch.frames is None:
+        raise ValueError('train_encoder needs batch.frames')
+    first_step = k_total - k_ft
+    eta = batch.eta
+
+    t_len, n_env = batch.rewards.shape
+    n = t_len * n_env
+    f32 = torch.float32
+    states = _plain(batch.states.reshape(n, -1), device, f32)  # (N, state_dim)
+    chains = _plain(batch.chains.reshape(n, k_ft + 1, *batch.chains.shape[3:]), device, f32)  # (N, K'+1, H, nb)
+    old_lp = _plain(batch.log_probs.reshape(n, k_ft), device, f32)  # (N, K')
+    rewards = _plain(batch.rewards, device, f32)  # (T, E)
+    dones = _plain(batch.dones, device, f32)
+    notdone = 1.0 - dones
+    next_values = _plain(batch.next_values, device, f32)
+    truncateds = _plain(batch.truncateds, device, f32)
+    frames = _plain(batch.frames.reshape(n, *batch.frames.shape[2:]), device) if cfg.train_encoder else None
+    next_states = None if batch.next_states is None else _plain(batch.next_states.reshape(n, -1), device, f32)
+
+    with torch.no_grad():
+        values = actor.value(states).view(t_len, n_env)
+        adv, ret = compute_advantages(rewards, values, next_values, dones, truncateds,
+                                      cfg.gamma, cfg.advantage, cfg.gae_lambda)
+        adv = adv.reshape(n)
+        if cfg.normalize_advantages and n > 1:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        td_target_rollout = (rewards + cfg.gamma * notdone * next_values).reshape(n)
+        discount = cfg.gamma_denoise ** torch.arange(k_ft - 1, -1, -1, device=device, dtype=torch.float32)
+        clips = clip_ratios(cfg, k_ft).to(device)
+    notdone_flat = notdone.reshape(n)
+    rewards_flat = rewards.reshape(n)
+
+    n_pairs = n * k_ft
+    mb = min(cfg.minibatch_size, n_pairs)
+    sums: dict[str, float] = {}
+    counts = 0
+    first: dict[str, float] = {}
+    epochs_run = 0
+    for epoch in range(cfg.n_epochs):
+        perm = torch.randperm(n_pairs, generator=generator).to(device)
+        epoch_kl, epoch_count = 0.0, 0
+        for start in range(0, n_pairs, mb):
+            idx = perm[start:start + mb]
+            env_i, j = idx // k_ft, idx % k_ft
+            x_k, x_next = chains[env_i, j], chains[env_i, j + 1]  # (M, H, nb)
+            cond = actor.encoder(frames[env_i]) if cfg.train_encoder else states[env_i]
+            new_lp = sampler.log_prob(actor.unet, x_k, x_next, first_step + j, cond, eta)  # (M,)
+            logratio = new_lp - old_lp[env_i, j]
+            ratio = logratio.exp()
+            a = adv[env_i] * discount[j]
+            eps = clips[j]
+            pg_loss = torch.max(-a * ratio, -a * torch.clamp(ratio, 1 - eps, 1 + eps)).mean()
+
+            v = actor.value(cond if cfg.train_encoder else states[env_i])
+            if cfg.value_target == 'current':
+                with torch.no_grad():
+                    target = rewards_flat[env_i] + cfg.gamma * notdone_flat[env_i] * actor.value(next_states[env_i])
+            else:
+                target = td_target_rollout[env_i]
+            v_loss = 0.5 * (target - v).pow(2).mean()
+
+            loss = pg_loss + cfg.value_coef * v_loss
+            for opt in opts:
+                opt.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norms = []
+            for opt in opts:
+                params = [p for g in opt.param_groups for p in g['params'] if p.grad is not None]
+                if cfg.max_grad_norm > 0 and params:
+                    grad_norms.append(float(nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)))
+                opt.step()
+
+            with torch.no_grad():
+                approx_kl = float(((ratio - 1) - logratio).mean())
+                clipfrac = float(((ratio - 1).abs() > eps).float().mean())
+                stats = {'pg_loss': float(pg_loss), 'value_loss': float(v_loss), 'approx_kl': approx_kl,
+                         'clipfrac': clipfrac, 'ratio_mean': float(ratio.mean()),
+                         'ratio_max_dev': float((ratio - 1).abs().max()),
+                         'new_logprob_mean': float(new_lp.mean()),
+                         'grad_norm': max(grad_norms) if grad_norms else float('nan')}
+            if not first:
+                first = {f'first_{k}': v for k, v in stats.items()
+                         if k in ('ratio_mean', 'ratio_max_dev', 'clipfrac', 'approx_kl')}
+            for key, value in stats.items():
+                sums[key] = sums.get(key, 0.0) + value
+            counts += 1
+            epoch_kl += approx_kl
+            epoch_count += 1
+        epochs_run = epoch + 1
+        if cfg.target_kl > 0 and epoch_kl / max(1, epoch_count) > cfg.target_kl:
+            break
+
+    logs = {key: value / max(1, counts) for key, value in sums.items()}
+    logs.update(first)
+    with torch.no_grad():
+        values_after = actor.value(states).reshape(n)
+    logs.update({
+        'n_minibatches': float(counts), 'epochs': float(epochs_run),
+        'advantage_mean_raw': float((ret - values).mean()), 'return_mean': float(ret.mean()),
+        'reward_mean': float(rewards.mean()), 'value_mean': float(values.mean()),
+        'explained_variance': _explained_variance(values_after, td_target_rollout),
+        'clip_ratio_first': float(clips[0]), 'clip_ratio_last': float(clips[-1]),
+    })
+    return logs
+
+
+__all__ = ['PPOConfig', 'RolloutBatch', 'compute_advantages', 'clip_ratios', 'make_optimizers',
+           'ppo_update']

@@ -1,0 +1,108 @@
+import os
+
+import pytest
+import torch
+
+from i2d_policy.actions import DEFAULT_ACTION_SPACE, ActionSpace
+from i2d_policy.dpa import DPAConfig, DiffusionPolicyActor, config_diff
+from i2d_policy.state_encoder import FrameContext
+
+from .conftest import tiny_dpa_config, tiny_unet_config
+
+
+def frames(b, n=3, size=32):
+    return torch.randint(0, 256, (b, n, 3, size, size), dtype=torch.uint8)
+
+
+def test_predict_action_from_frames_and_state():
+    actor = DiffusionPolicyActor(tiny_dpa_config()).eval()
+    out = actor.predict_action(frames=frames(2), seed=0)
+    assert out['bins'].shape == (2, 9) and out['bins'].dtype == torch.int64
+    assert out['bins'].min() >= 0 and out['bins'].max() <= 10
+    assert out['onehot'].shape == (2, 9, 11) and torch.all(out['onehot'].sum(-1) == 1)
+    assert torch.equal(out['onehot'].argmax(-1), out['bins'])
+    assert torch.allclose(out['dy'], DEFAULT_ACTION_SPACE.bins_to_dy(out['bins']))
+    assert out['x0'].shape == (2, 9, 11) and out['state'].shape == (2, 32) and out['value'].shape == (2,)
+    again = actor.predict_action(state=out['state'], seed=0)
+    assert torch.equal(again['bins'], out['bins'])  # eta = 0 and the same seed: the same plan
+    chain = actor.predict_action(state=out['state'], seed=0, eta=1.0, return_chain=True)
+    assert chain['chain'].shape == (2, 6, 9, 11) and chain['log_probs'].shape == (2, 5)
+    with pytest.raises(ValueError, match='exactly one'):
+        actor.predict_action()
+    with pytest.raises(ValueError, match='state must be'):
+        actor.predict_action(state=torch.zeros(2, 7))
+
+
+def test_predict_action_with_a_frame_context_and_traced_unet():
+    actor = DiffusionPolicyActor(tiny_dpa_config()).eval()
+    f = frames(1)
+    ctx = FrameContext(actor.encoder)
+    for t in range(3):
+        ctx.push(f[0, t])
+    a = actor.predict_action(state=ctx.state(), seed=4)
+    b = actor.predict_action(frames=f, seed=4, eps_net=actor.trace_unet(1))
+    assert torch.equal(a['bins'], b['bins'])
+
+
+def test_config_validation_and_dict_round_trip():
+    cfg = tiny_dpa_config()
+    assert DPAConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match='action space'):
+        tiny_dpa_config(action_space=ActionSpace(horizon=8))
+    with pytest.raises(ValueError, match='cond_dim'):
+        tiny_dpa_config(unet=tiny_unet_config(cond_dim=16))
+    with pytest.raises(ValueError, match='unknown config keys'):
+        DPAConfig.from_dict({**cfg.to_dict(), 'bogus': 1})
+
+
+def test_checkpoint_round_trip(tmp_path):
+    actor = DiffusionPolicyActor(tiny_dpa_config()).eval()
+    path = actor.save(tmp_path / 'ckpt' / 'dpa.pt', extra={'iteration': 12})
+    assert path.is_file()
+    assert os.listdir(path.parent) == ['dpa.pt']  # the temporary file is gone
+    f = frames(2)
+    expected = actor.predict_action(frames=f, seed=1, eta=1.0)
+
+    other = DiffusionPolicyActor(tiny_dpa_config()).eval()
+    assert not torch.equal(other.predict_action(frames=f, seed=1, eta=1.0)['x0'], expected['x0'])
+    assert other.load(path) == {'iteration': 12}
+    got = other.predict_action(frames=f, seed=1, eta=1.0)
+    assert torch.equal(got['x0'], expected['x0']) and torch.equal(got['value'], expected['value'])
+
+    rebuilt = DiffusionPolicyActor.from_checkpoint(path).eval()
+    assert rebuilt.cfg == actor.cfg
+    assert torch.equal(rebuilt.predict_action(frames=f, seed=1, eta=1.0)['x0'], expected['x0'])
+    # overwriting is atomic too
+    actor.save(path)
+    assert os.listdir(path.parent) == ['dpa.pt']
+
+
+def test_incompatible_checkpoint_names_the_difference(tmp_path):
+    path = DiffusionPolicyActor(tiny_dpa_config()).save(tmp_path / 'a.pt')
+    other = DiffusionPolicyActor(tiny_dpa_config(n_steps=7, unet=tiny_unet_config(dim=16)))
+    with pytest.raises(ValueError) as info:
+        other.load(path)
+    msg = str(info.value)
+    assert 'unet.dim: checkpoint 8, this actor 16' in msg
+    assert 'diffusion.n_steps: checkpoint 5, this actor 7' in msg
+    assert config_diff({'a': {'b': 1}}, {'a': {'b': 1}}) == []
+
+
+@pytest.mark.parametrize('content', [b'', b'not a checkpoint at all', 'truncated', 'foreign'])
+def test_corrupt_checkpoint_raises_a_clear_error(tmp_path, content):
+    path = tmp_path / 'bad.pt'
+    if content == 'truncated':
+        DiffusionPolicyActor(tiny_dpa_config()).save(path)
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif content == 'foreign':
+        torch.save({'weights': torch.zeros(3)}, path)
+    else:
+        path.write_bytes(content)
+    actor = DiffusionPolicyActor(tiny_dpa_config())
+    with pytest.raises(ValueError, match='not a (readable )?DPA checkpoint'):
+        actor.load(path)
+    with pytest.raises(ValueError):
+        DiffusionPolicyActor.from_checkpoint(path)
+    with pytest.raises(FileNotFoundError):
+        actor.load(tmp_path / 'missing.pt')
