@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import os
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -103,21 +105,31 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float,
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--scenario', default='day_straight')
-    p.add_argument('--seconds', type=float, default=20.0, help='measuring time per side')
+    p.add_argument('--seconds', type=float, default=10.0, help='measuring time per side and round')
+    p.add_argument('--rounds', type=int, default=3, help='alternating bare/ROS rounds')
     p.add_argument('--write', type=Path, default=None, help='append the result (markdown) to this file')
     args = p.parse_args(argv)
-    bare, bare_ticks = bare_throughput(args.scenario, args.seconds)
-    print(f'bare environment : {bare:7.1f} ticks/s ({bare_ticks} ticks)', flush=True)
-    ros, ros_ticks, timeouts = ros_throughput(args.scenario, args.seconds)
-    print(f'ROS graph        : {ros:7.1f} ticks/s ({ros_ticks} ticks, lockstep timeouts {timeouts})')
-    ratio = ros / bare
+    ratios, ros_rates, bare_rates = [], [], []
+    for r in range(args.rounds):
+        bare, bare_ticks = bare_throughput(args.scenario, args.seconds, seed=r)
+        ros, ros_ticks, timeouts = ros_throughput(args.scenario, args.seconds, seed=r)
+        ratios.append(ros / bare)
+        ros_rates.append(ros)
+        bare_rates.append(bare)
+        print(f'round {r + 1}: bare {bare:6.1f} ticks/s, ROS {ros:6.1f} ticks/s '
+              f'(lockstep timeouts {timeouts}), ratio {ros / bare:.2f}, '
+              f'load {open("/proc/loadavg").read().split()[0]}', flush=True)
+    ratio = statistics.median(ratios)
+    ros = statistics.median(ros_rates)
+    bare = statistics.median(bare_rates)
     rtf = ros * 0.05
-    print(f'ratio ROS/bare   : {ratio:7.2f}   (goal >= 0.50)')
-    print(f'real-time factor : {rtf:7.2f}x  (goal >= 3x)')
+    print(f'median ratio ROS/bare : {ratio:5.2f}   (goal >= 0.50)')
+    print(f'median real-time factor: {rtf:5.2f}x  (goal >= 3x; ROS {ros:.1f} ticks/s, bare {bare:.1f})')
     if args.write:
-        line = (f'| {_dt.date.today()} | {platform.node()} ({platform.machine()}, '
-                f'{__import__("os").cpu_count()} cores) | {args.scenario} | {bare:.1f} | {ros:.1f} | '
-                f'{ratio:.2f} | {rtf:.2f}x | `python -m i2d_bringup.bench_bridge --seconds {args.seconds:g}` |\n')
+        line = (f'| {_dt.date.today()} | {platform.machine()}, {os.cpu_count()} cores, load '
+                f'{open("/proc/loadavg").read().split()[0]} | {args.scenario} | {bare:.1f} | {ros:.1f} | '
+                f'{ratio:.2f} ({", ".join(f"{x:.2f}" for x in ratios)}) | {rtf:.2f}x | '
+                f'`python -m i2d_bringup.bench_bridge --seconds {args.seconds:g} --rounds {args.rounds}` |\n')
         with open(args.write, 'a') as f:
             f.write(line)
     return 0

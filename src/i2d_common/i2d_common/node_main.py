@@ -10,9 +10,14 @@ def _sigterm_as_interrupt(signum, frame):  # noqa: ARG001
     raise KeyboardInterrupt
 
 
-def spin_node(make_node: Callable[[], object], args=None, multithreaded: bool = False,
+def spin_node(make_node: Callable[[], object], args=None, executor: str = 'single',
               num_threads: int = 2) -> int:
     """rclpy.init, build the node, spin until Ctrl-C/SIGTERM/shutdown, then clean up.
+
+    ``executor``: 'single' (SingleThreadedExecutor) or 'multi' (MultiThreadedExecutor with
+    ``num_threads``, for nodes with a heavy service in its own callback group).
+    rclpy.experimental.EventsExecutor was measured and is not offered: in rclpy 7.1.6 it did not
+    answer a service call and lost lockstep messages (the bridge timed out on every tick).
 
     SIGTERM is handled like Ctrl-C so that supervisors can stop a node gracefully (nodes that
     own files, such as the bag recorder, close them in ``destroy_node``).
@@ -26,12 +31,15 @@ def spin_node(make_node: Callable[[], object], args=None, multithreaded: bool = 
     code = 0
     try:
         node = make_node()
-        if multithreaded:
-            executor = MultiThreadedExecutor(num_threads=num_threads)
-            executor.add_node(node)
-            executor.spin()
+        if executor == 'multi':
+            ex = MultiThreadedExecutor(num_threads=num_threads)
+        elif executor == 'single':
+            from rclpy.executors import SingleThreadedExecutor
+            ex = SingleThreadedExecutor()
         else:
-            rclpy.spin(node)
+            raise ValueError(f"executor must be 'single' or 'multi', got {executor!r}")
+        ex.add_node(node)
+        ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:  # a node that cannot start says why and exits non-zero

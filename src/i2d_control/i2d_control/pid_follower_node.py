@@ -74,7 +74,7 @@ class PidFollowerNode(Node):
         self.create_subscription(Odometry, 'odom', lambda m: self._pairer.add('odom', stamp_to_ns(m.header.stamp), m), QOS)
         self.create_subscription(StepStatus, 'sim/status', lambda m: self._pairer.add('status', stamp_to_ns(m.header.stamp), m), QOS)
         self._pairer = StampPairer(('odom', 'status'), self._on_tick)
-        self.create_timer(0.01, self._check_plan_wait)
+        self.create_timer(0.05, self._check_plan_wait)
 
         self._poses: OrderedDict[int, tuple[float, float, float]] = OrderedDict()
         self._plan: tuple[int, np.ndarray] | None = None  # (stamp ns, points (N, 2) in base_link)

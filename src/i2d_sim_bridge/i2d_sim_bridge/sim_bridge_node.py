@@ -48,6 +48,9 @@ from .scenarios import get_scenario
 
 MODES = ('lockstep', 'realtime')
 
+#: How often (wall s) lockstep checks whether the answer to a tick is overdue.
+TIMEOUT_CHECK_PERIOD = 0.05
+
 #: Reliable, keep-last QoS of every topic of the tick (INTERFACES.md: explicit depths).
 TICK_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                       depth=10, durability=DurabilityPolicy.VOLATILE)
@@ -79,6 +82,10 @@ class SimBridgeNode(Node):
                     'camera_width': default_cam.width, 'camera_height': default_cam.height,
                     'camera_fov_deg': float(default_cam.fov_deg)}
         p = {spec.name: declare(self, spec, defaults[spec.name]) for spec in PARAMS}
+        # Parameters read on every tick, kept as attributes (updated in _on_set_parameters).
+        self.lockstep_timeout = float(p['lockstep_timeout'])
+        self.wait_for_plan = bool(p['wait_for_plan'])
+        self.auto_reset = bool(p['auto_reset'])
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         mode = p['mode']
@@ -124,7 +131,7 @@ class SimBridgeNode(Node):
         if mode == 'realtime':
             self.create_timer(dt, self._realtime_tick)
         else:
-            self.create_timer(0.01, self._check_timeout)
+            self.create_timer(TIMEOUT_CHECK_PERIOD, self._check_timeout)
         if p['autostart']:
             self._start_episode(scenario, self.seed)
         self.get_logger().info(
@@ -193,7 +200,7 @@ class SimBridgeNode(Node):
     def _check_timeout(self) -> None:
         if self._awaiting is None:
             return
-        if time.monotonic() - self._published_wall > self.get_parameter('lockstep_timeout').value:
+        if time.monotonic() - self._published_wall > self.lockstep_timeout:
             self.timeouts += 1
             missing = [n for n, ok in (('cmd', self._have_cmd),
                                        ('plan', self._have_plan or not self._need_plan)) if not ok]
@@ -232,7 +239,7 @@ class SimBridgeNode(Node):
         self.ended = ended
         if not ended and self.mode == 'lockstep':
             self._awaiting = self.sim_ns
-            self._need_plan = status.plan_due and self.get_parameter('wait_for_plan').value
+            self._need_plan = status.plan_due and self.wait_for_plan
             self._have_cmd = self._have_plan = False
             self._published_wall = time.monotonic()
         self.pub_status.publish(_status_msg(status, stamp, self.episode, self.timeouts))
@@ -241,13 +248,20 @@ class SimBridgeNode(Node):
                 f'episode {self.episode} ended ({status.end_reason}) at step {status.step}: '
                 f'route {100 * status.route_completion:.1f}%, return {status.episode_return:.2f}, '
                 f'infractions {status.infractions}')
-            if self.get_parameter('auto_reset').value:
+            if self.auto_reset:
                 self._start_episode(None, self.seed + 1)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         for p in params:
             if p.name == 'mode' and p.value != self.mode:
                 return SetParametersResult(successful=False, reason='mode is fixed at start-up')
+        for p in params:
+            if p.name == 'lockstep_timeout':
+                self.lockstep_timeout = float(p.value)
+            elif p.name == 'wait_for_plan':
+                self.wait_for_plan = bool(p.value)
+            elif p.name == 'auto_reset':
+                self.auto_reset = bool(p.value)
         return SetParametersResult(successful=True)
 
 
