@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import array
-import importlib
 import json
 import math
 import os
@@ -28,25 +27,14 @@ import time
 from collections import deque
 from typing import Any, Callable, Iterable
 
+from i2d_common.msgtypes import import_message_type
+
 #: Elements of an array (and characters of a string) printed before '...' (as ros2 topic echo).
 DEFAULT_TRUNCATE = 128
 TRUNCATED = '...'
 
 
 # -- message -> text (ROS-free apart from the message classes) ------------------------------------
-def import_message_type(msgtype: str):
-    """``pkg/msg/Name`` (or ``pkg/Name``) -> the generated Python message class."""
-    parts = msgtype.strip().split('/')
-    if len(parts) == 2:
-        parts = [parts[0], 'msg', parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise ValueError(f'not a message type: {msgtype!r} (expected pkg/msg/Name)')
-    try:
-        return getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f'cannot import message type {msgtype}: {exc}') from None
-
-
 def _is_message(value: Any) -> bool:
     return hasattr(type(value), 'get_fields_and_field_types')
 

@@ -17,7 +17,6 @@ already delivered to the subscriptions but not yet taken are written too.
 """
 from __future__ import annotations
 
-import importlib
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -29,6 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.exceptions import ParameterUninitializedException
 from rcl_interfaces.msg import ParameterDescriptor
 
+from i2d_common.msgtypes import import_message_type
 from i2d_common.node_main import spin_node
 from i2d_common.params import ParamSpec, config_from_node, declare_from_spec
 
@@ -57,17 +57,6 @@ SPECS = (
     ParamSpec('discovery_period', 'seconds between looks at the graph for topics not there yet',
               range=(0.01, 1.0), read_only=True),
 )
-
-
-def import_message_type(msgtype: str):
-    """``pkg/msg/Name`` (or ``pkg/Name``) -> the generated Python message class."""
-    parts = msgtype.split('/')
-    if len(parts) == 2:
-        parts = [parts[0], 'msg', parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise ValueError(f'not a message type: {msgtype!r}')
-    module = importlib.import_module(f'{parts[0]}.{parts[1]}')
-    return getattr(module, parts[2])
 
 
 def _qos_dict(profile) -> dict:
