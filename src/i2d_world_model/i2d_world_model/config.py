@@ -5,7 +5,7 @@ checkpoint stores): `to_dict()` gives only ints, floats, strings, bools and list
 `from_dict()` rejects unknown and missing keys with a message that names them.
 
 Three presets:
-- `tiny()`: 16x16 frames and a few thousand parameters, for the unit tests (seconds).
+- `tiny()`: 16x16 frames, about 43 k parameters, for the unit tests (seconds).
 - `default()`: 64x64 pixel space, sized for this project's 2-core CPU (module docstring of
   `world_model.py` has the measured numbers).
 - `large()`: a wider full-resolution network for a GPU.
@@ -249,7 +249,7 @@ class WorldModelConfig(_DictMixin):
 
 
 def tiny() -> WorldModelConfig:
-    """Unit-test preset: 16x16 frames, P = 5, H = 9, a few thousand parameters."""
+    """Unit-test preset: 16x16 frames, P = 5, H = 9, about 43 k parameters."""
     return WorldModelConfig(
         image_height=16, image_width=16,
         unet=VideoUNetConfig(patch_size=2, channels=(8, 16), blocks_per_level=1, temporal_from_level=1,

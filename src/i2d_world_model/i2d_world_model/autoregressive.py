@@ -1,0 +1,89 @@
+"""The one-step autoregressive baseline for the fidelity study (the "RSSM-like" rollout the paper argues against).
+
+Same building blocks and the same config as DiffDreamer, so the comparison isolates one thing:
+imagining H frames at once versus one frame at a time. The network is the same video U-Net on a
+clip of P+1 context frames plus ONE noisy frame, conditioned on one waypoint; `imagine` rolls it
+out H times, each imagined frame (rounded to uint8, as a recorded frame would be) sliding into the
+next step's context. The same EDM training noise, sampler (n_steps per frame, so H times the
+network calls of DiffDreamer per imagine, each on P+2 instead of P+1+H frames), loss terms and
+reward head are used.
+
+- Waypoint of a step: the step's own (Delta X, Delta Y) = tau_{j+1} - tau_j, i.e. the next
+  waypoint expressed relative to the frame being extended (translation only, the convention of
+  the trajectory's cumulative Delta Y).
+- Training: for each clip, one step j in [0, H) is drawn uniformly; frames j .. j+P+1 of the clip
+  are the context and the target. With one future frame L_dynamics is 0 (losses.py). The reward
+  head is trained exactly as DiffDreamer's, on all H recorded windows.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from .config import WorldModelConfig
+from .edm import Denoiser, sample, sample_training_sigma
+from .losses import world_model_loss
+from .reward_head import StateEncoder, actions_from_trajectory
+from .video_unet import VideoUNet
+from .world_model import WorldModelBase, eval_mode, frames_to_float, frames_to_uint8, make_generator
+
+
+class AutoregressiveWorldModel(WorldModelBase):
+    """One frame per sampler run, rolled out H times; same `loss` / `imagine` interface as DiffDreamer."""
+
+    kind = 'autoregressive'
+
+    def __init__(self, config: WorldModelConfig | None = None, state_encoder: StateEncoder | None = None):
+        super().__init__(config, state_encoder)
+        cfg = self.config
+        net = VideoUNet(cfg.unet, n_frames=cfg.context_frames + 1, horizon=1, traj_dim=cfg.trajectory.embed_dim)
+        self.denoiser = Denoiser(net, cfg.edm)
+
+    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """L_M on one randomly chosen step per clip (batch as DiffDreamer.loss)."""
+        cfg = self.config
+        n_ctx = cfg.context_frames
+        frames = self._frames(batch['frames'], cfg.clip_frames, "batch['frames']")
+        b = frames.shape[0]
+        traj = self._trajectory(batch['trajectory'], b)
+        j = torch.randint(0, cfg.horizon, (b,), device=frames.device)  # (B,) step per clip
+        idx = j[:, None] + torch.arange(n_ctx + 1, device=frames.device)[None, :]  # (B, P+2)
+        win = frames[torch.arange(b, device=frames.device)[:, None], idx]  # (B, P+2, 3, h, w)
+        step = actions_from_trajectory(traj)[torch.arange(b, device=frames.device), j][:, None]  # (B, 1, 2)
+        x = frames_to_float(win)
+        sigma = sample_training_sigma(b, cfg.edm, device=x.device)
+        noisy = x[:, n_ctx:] + sigma.view(-1, 1, 1, 1, 1) * torch.randn_like(x[:, n_ctx:])
+        x_noisy = torch.cat([x[:, :n_ctx], noisy], dim=1)
+        sig = torch.cat([sigma.new_zeros(b, n_ctx), sigma[:, None]], dim=1)  # (B, P+2)
+        denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(step))
+        r_pred = r_true = None
+        if batch.get('rewards') is not None:
+            r_true = self._rewards(batch['rewards'], b)
+            r_pred = self.reward_head(frames, traj)
+        loss, logs = world_model_loss(denoised, x, sigma, n_ctx, r_pred, r_true, cfg.loss, cfg.edm.sigma_data)
+        logs['sigma'] = sigma.mean().item()
+        return loss, logs
+
+    @torch.no_grad()
+    def imagine(self, context, trajectory, seed: int | torch.Generator | None = None, n_steps: int | None = None,
+                sampler: str | None = None, return_clip: bool = False) -> dict[str, torch.Tensor]:
+        """As DiffDreamer.imagine: {'frames': (B, H, 3, h, w) uint8, 'rewards': (B, H)[, 'clip']}."""
+        cfg = self.config
+        ctx = self._frames(context, cfg.context_frames, 'context')
+        traj = self._trajectory(trajectory, ctx.shape[0])
+        steps = actions_from_trajectory(traj)  # (B, H, 2)
+        gen = make_generator(seed, self.device)
+        clip = ctx
+        with eval_mode(self):
+            for i in range(cfg.horizon):
+                window = frames_to_float(clip[:, -cfg.context_frames:])
+                fn = self.denoise_fn(window[:, -1], self.traj_embed(steps[:, i:i + 1]))
+                new = sample(fn, window, 1, cfg.edm, gen, n_steps, sampler)[:, -1:]
+                clip = torch.cat([clip, frames_to_uint8(new)], dim=1)
+            rewards = self.reward_head(clip, traj).float()
+        out = {'frames': clip[:, cfg.context_frames:], 'rewards': rewards}
+        if return_clip:
+            out['clip'] = clip
+        return out

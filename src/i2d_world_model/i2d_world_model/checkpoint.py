@@ -1,0 +1,142 @@
+"""World-model checkpoints: one file, written atomically, read with torch.load(weights_only=True).
+
+Payload (a plain dict, nothing but tensors and Python primitives):
+    format         'i2d_world_model'
+    format_version 1
+    kind           'diffdreamer' | 'autoregressive'
+    config         WorldModelConfig.to_dict()
+    external_state_encoder  bool: the reward head was trained on a state encoder given from outside
+    state_dict     the model's tensors
+    extra          caller's dict of primitives (training step, metrics, ...)
+
+Compatibility: a checkpoint loads into a model when every config field that shapes or interprets
+the weights is equal; the fields in RUNTIME_KEYS (sampler settings, training-only settings) may
+differ, and the model keeps its own.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .config import ConfigError, WorldModelConfig
+
+FORMAT = 'i2d_world_model'
+FORMAT_VERSION = 1
+
+RUNTIME_KEYS = frozenset({
+    'edm.P_mean', 'edm.P_std', 'edm.sigma_min', 'edm.sigma_max', 'edm.rho', 'edm.n_sampling_steps',
+    'edm.sampler', 'edm.guidance_scale', 'loss.lambda_dynamics', 'loss.lambda_structure',
+    'loss.lambda_reward', 'trajectory.dropout', 'unet.dropout',
+})
+"""Config fields that do not affect the weights' meaning; they may differ between checkpoint and model."""
+
+
+class CheckpointError(RuntimeError):
+    """The file is not a usable world-model checkpoint, or does not fit the model."""
+
+
+def _flatten(d: dict[str, Any], prefix: str = '') -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f'{prefix}{k}.'))
+        else:
+            out[f'{prefix}{k}'] = v
+    return out
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any], ignore=RUNTIME_KEYS) -> list[str]:
+    """'key: a vs b' for every flattened key that differs (keys in `ignore` skipped)."""
+    fa, fb = _flatten(a), _flatten(b)
+    diffs = []
+    for k in sorted(set(fa) | set(fb)):
+        if k in ignore:
+            continue
+        va, vb = fa.get(k, '<absent>'), fb.get(k, '<absent>')
+        if va != vb:
+            diffs.append(f'{k}: {va!r} vs {vb!r}')
+    return diffs
+
+
+def save_checkpoint(path: str | os.PathLike, model: nn.Module, kind: str, config: WorldModelConfig,
+                    external_state_encoder: bool, extra: dict[str, Any] | None = None) -> Path:
+    """Write the checkpoint to a temporary file in the same folder, fsync, then os.replace onto `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        'format': FORMAT,
+        'format_version': FORMAT_VERSION,
+        'kind': kind,
+        'config': config.to_dict(),
+        'external_state_encoder': bool(external_state_encoder),
+        'state_dict': {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        'extra': dict(extra or {}),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, kind: str, map_location='cpu') -> dict[str, Any]:
+    """Read and check a checkpoint file; returns the payload with 'config' as a WorldModelConfig."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f'world-model checkpoint not found: {path}')
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated, not a zip/pickle, or holding non-primitive objects
+        raise CheckpointError(f'{path} is not a readable checkpoint (corrupt or not written by '
+                              f'torch.save): {type(e).__name__}: {e}') from e
+    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
+        raise CheckpointError(f'{path} is not an {FORMAT} checkpoint')
+    if payload.get('format_version') != FORMAT_VERSION:
+        raise CheckpointError(f'{path} has format version {payload.get("format_version")!r}; '
+                              f'this code reads version {FORMAT_VERSION}')
+    if payload.get('kind') != kind:
+        raise CheckpointError(f'{path} holds a {payload.get("kind")!r} model, not {kind!r}')
+    missing = {'config', 'state_dict', 'external_state_encoder'} - set(payload)
+    if missing:
+        raise CheckpointError(f'{path} lacks {sorted(missing)}')
+    try:
+        payload['config'] = WorldModelConfig.from_dict(payload['config'])
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f'{path}: stored config is not valid for this code: {e}') from e
+    return payload
+
+
+def check_encoder(path, payload: dict[str, Any], has_external: bool) -> None:
+    """The reward head must be loaded with the same kind of state encoder it was trained with."""
+    if payload['external_state_encoder'] and not has_external:
+        raise CheckpointError(f'{path}: the reward head was trained on an external state encoder; '
+                              'pass the same state_encoder when loading')
+    if not payload['external_state_encoder'] and has_external:
+        raise CheckpointError(f'{path}: the reward head was trained with the internal fallback encoder; '
+                              'load it without a state_encoder')
+
+
+def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: WorldModelConfig) -> None:
+    """Load the payload's weights into `model` after checking that the configs are compatible."""
+    diffs = config_differences(payload['config'].to_dict(), model_config.to_dict())
+    if diffs:
+        raise CheckpointError(f'{path} is incompatible with this model (checkpoint vs model): ' + '; '.join(diffs))
+    try:
+        model.load_state_dict(payload['state_dict'], strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f'{path}: weights do not fit the model: {e}') from e

@@ -1,0 +1,232 @@
+"""DiffDreamer: the video-diffusion world model of Imagine-2-Drive (paper section III-B), ROS-free.
+
+    model = DiffDreamer(config.default(), state_encoder=None)
+    loss, logs = model.loss({'frames': (B, P+1+H, 3, h, w) uint8,
+                             'trajectory': (B, H, 2) float, 'rewards': (B, H) float})
+    out = model.imagine(context (B, P+1, 3, h, w) uint8, trajectory (B, H, 2), seed=0)
+    out['frames'] (B, H, 3, h, w) uint8, out['rewards'] (B, H) float32
+    model.save(path); DiffDreamer.load(path)
+
+One clip of P+1+H frames is denoised at once (all H futures together, no one-step rollout): the
+P+1 clean context frames sit at noise level 0 and are restored before every sampler step, the
+current frame is concatenated on channels to every frame, and the trajectory's Fourier embedding
+steers every frame through adaptive GroupNorm (video_unet.py). EDM preconditioning and the
+few-step sampler are in edm.py, the loss terms in losses.py, the reward head in reward_head.py.
+
+Pixel space, decided by measurement (`python -m i2d_world_model.bench`; torch 2.13 CPU, 2 threads
+of this project's shared 2-core Xeon; min over repeats, since other jobs share the cores and the
+medians ran 1.1x to 10x higher):
+
+- default preset, pixel space 64x64 (2x2 patches -> U-Net at 32/16/8): 1.70 M parameters,
+  5.3 GFLOP per denoiser call on the 15-frame clip, 40-45 ms per call, imagine H = 9 with 3 Euler
+  steps + reward head: 145 ms at batch 1 (budget 250 ms), 1.08 s at batch 8 (7.4 imagines/s;
+  larger batches barely raise throughput on 2 cores). Training step (AdamW, batch 8):
+  135 ms per clip, i.e. ~25 k clips per hour.
+- latent alternative (untrained f = 4 conv autoencoder 3x64x64 <-> 4x16x16, 0.1 M parameters, and a
+  3.0 M-parameter U-Net at 16x16): 109 ms for the same imagine.
+Pixel space is within budget and the latent variant saves only ~25 %, so there is no gain to buy
+with its costs: a second model to train first, its reconstruction error as a ceiling on fidelity
+(at 64x64 a distant car is a few pixels, what f = 4 blurs first), and Vista's high-pass structure
+loss acting on latents instead of images. DIAMOND makes the same choice at 64x64.
+Synthetic check (16x16 scrolling textures steered by the trajectory, 800 steps): imagined MSE per
+future step 58 -> 500 vs 144 -> 4056 for copying the current frame; with the mirrored trajectory it
+is 2-4x worse than with the true one; the autoregressive baseline starts lower (30) and ends
+higher (1152), the compounding error the paper argues against.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import checkpoint as ckpt
+from .config import WorldModelConfig, default
+from .edm import Denoiser, sample, sample_training_sigma
+from .fourier import TrajectoryEmbedding
+from .losses import world_model_loss
+from .reward_head import RewardHead, StateEncoder
+from .video_unet import VideoUNet
+
+
+def frames_to_float(frames: torch.Tensor) -> torch.Tensor:
+    """uint8 [0, 255] -> float32 [-1, 1]."""
+    return frames.float() / 127.5 - 1.0
+
+
+def frames_to_uint8(x: torch.Tensor) -> torch.Tensor:
+    """float [-1, 1] -> uint8, clamped and rounded (inverse of frames_to_float on uint8 values)."""
+    return ((x.clamp(-1.0, 1.0) + 1.0) * 127.5).round().to(torch.uint8)
+
+
+def make_generator(seed: int | torch.Generator | None, device) -> torch.Generator | None:
+    """A torch.Generator from a seed (None: use torch's global generator)."""
+    if seed is None or isinstance(seed, torch.Generator):
+        return seed
+    g = torch.Generator(device=device)
+    g.manual_seed(int(seed))
+    return g
+
+
+@contextlib.contextmanager
+def eval_mode(module: nn.Module):
+    """Temporarily switch to eval mode (dropout and trajectory dropout off), then restore."""
+    was = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was)
+
+
+class WorldModelBase(nn.Module):
+    """Shared parts of DiffDreamer and the autoregressive baseline: validation, reward head, checkpoints."""
+
+    kind = 'base'
+
+    def __init__(self, config: WorldModelConfig | None, state_encoder: StateEncoder | None):
+        super().__init__()
+        self.config = config if config is not None else default()
+        self.traj_embed = TrajectoryEmbedding(self.config.trajectory)
+        self.reward_head = RewardHead(self.config, state_encoder)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # ------------------------------------------------------------------------------- validation
+    def _frames(self, frames, n: int, name: str) -> torch.Tensor:
+        t = torch.as_tensor(frames)
+        c, h, w = self.config.frame_shape
+        if t.dim() != 5 or tuple(t.shape[1:]) != (n, c, h, w):
+            raise ValueError(f'{name} must have shape (B, {n}, {c}, {h}, {w}), got {tuple(t.shape)}')
+        if t.dtype != torch.uint8:
+            raise ValueError(f'{name} must be uint8 (rgb8), got {t.dtype}')
+        return t.to(self.device)
+
+    def _trajectory(self, trajectory, batch: int) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(trajectory) if not torch.is_tensor(trajectory) else trajectory)
+        t = t.to(device=self.device, dtype=torch.float32)
+        hz = self.config.horizon
+        if tuple(t.shape) != (batch, hz, 2):
+            raise ValueError(f'trajectory must have shape ({batch}, {hz}, 2), got {tuple(t.shape)}')
+        if not torch.isfinite(t).all():
+            raise ValueError('trajectory contains NaN or inf')
+        return t
+
+    def _rewards(self, rewards, batch: int) -> torch.Tensor:
+        r = torch.as_tensor(rewards).to(device=self.device, dtype=torch.float32)
+        if tuple(r.shape) != (batch, self.config.horizon):
+            raise ValueError(f'rewards must have shape ({batch}, {self.config.horizon}), got {tuple(r.shape)}')
+        return r
+
+    # --------------------------------------------------------------------------------- sampling
+    def denoise_fn(self, current: torch.Tensor, traj_emb: torch.Tensor, guidance_scale: float | None = None):
+        """D(clip; sigma) for the sampler (self.denoiser), with classifier-free guidance on the trajectory
+        when guidance_scale (default config.edm.guidance_scale) != 1."""
+        if guidance_scale is None:
+            guidance_scale = self.config.edm.guidance_scale
+        if guidance_scale == 1.0:
+            return lambda clip, sig: self.denoiser(clip, sig, current, traj_emb)
+        null = TrajectoryEmbedding.null_like(traj_emb)
+
+        def guided(clip, sig):
+            both = self.denoiser(torch.cat([clip, clip]), torch.cat([sig, sig]), torch.cat([current, current]),
+                                 torch.cat([traj_emb, null]))
+            cond, uncond = both.chunk(2)
+            return uncond + guidance_scale * (cond - uncond)
+        return guided
+
+    # ------------------------------------------------------------------------------ checkpoints
+    def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None):
+        """Atomic checkpoint (temporary file + os.replace); see checkpoint.py for the payload."""
+        return ckpt.save_checkpoint(path, self, self.kind, self.config,
+                                    self.reward_head.external_encoder is not None, extra)
+
+    def load_weights(self, path: str | os.PathLike, map_location=None) -> dict[str, Any]:
+        """Load a checkpoint into this model; CheckpointError if incompatible. Returns its 'extra'."""
+        payload = ckpt.read_checkpoint(path, self.kind, map_location or self.device)
+        ckpt.check_encoder(path, payload, self.reward_head.external_encoder is not None)
+        ckpt.load_state(self, path, payload, self.config)
+        return payload.get('extra', {})
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, state_encoder: StateEncoder | None = None, map_location='cpu'):
+        """Build the model from the checkpoint's own config and load its weights."""
+        payload = ckpt.read_checkpoint(path, cls.kind, map_location)
+        ckpt.check_encoder(path, payload, state_encoder is not None)
+        model = cls(payload['config'], state_encoder=state_encoder)
+        ckpt.load_state(model, path, payload, model.config)
+        model.checkpoint_extra = payload.get('extra', {})
+        return model.to(map_location)
+
+
+class DiffDreamer(WorldModelBase):
+    """Video-diffusion world model: H future frames at once from P+1 context frames and a trajectory."""
+
+    kind = 'diffdreamer'
+
+    def __init__(self, config: WorldModelConfig | None = None, state_encoder: StateEncoder | None = None):
+        super().__init__(config, state_encoder)
+        cfg = self.config
+        net = VideoUNet(cfg.unet, n_frames=cfg.clip_frames, horizon=cfg.horizon, traj_dim=cfg.trajectory.embed_dim)
+        self.denoiser = Denoiser(net, cfg.edm)
+
+    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """L_M on a training batch.
+
+        batch: 'frames' (B, P+1+H, 3, h, w) uint8 (context then recorded future),
+               'trajectory' (B, H, 2) the trajectory that was driven, 'rewards' (B, H) (optional).
+        Returns (loss, logs) as losses.world_model_loss, plus logs['sigma'] (mean training sigma).
+        """
+        cfg = self.config
+        n_ctx = cfg.context_frames
+        frames = self._frames(batch['frames'], cfg.clip_frames, "batch['frames']")
+        b = frames.shape[0]
+        traj = self._trajectory(batch['trajectory'], b)
+        x = frames_to_float(frames)  # (B, F, 3, h, w)
+        sigma = sample_training_sigma(b, cfg.edm, device=x.device)  # (B,)
+        noisy_future = x[:, n_ctx:] + sigma.view(-1, 1, 1, 1, 1) * torch.randn_like(x[:, n_ctx:])
+        x_noisy = torch.cat([x[:, :n_ctx], noisy_future], dim=1)
+        sig = torch.cat([sigma.new_zeros(b, n_ctx), sigma[:, None].expand(b, cfg.horizon)], dim=1)  # (B, F)
+        denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(traj))
+        r_pred = r_true = None
+        if batch.get('rewards') is not None:
+            r_true = self._rewards(batch['rewards'], b)
+            r_pred = self.reward_head(frames, traj)  # trained on the recorded frames
+        loss, logs = world_model_loss(denoised, x, sigma, n_ctx, r_pred, r_true, cfg.loss, cfg.edm.sigma_data)
+        logs['sigma'] = sigma.mean().item()
+        return loss, logs
+
+    @torch.no_grad()
+    def imagine(self, context, trajectory, seed: int | torch.Generator | None = None, n_steps: int | None = None,
+                sampler: str | None = None, return_clip: bool = False) -> dict[str, torch.Tensor]:
+        """Imagine the H frames and rewards that follow `context` when driving `trajectory`.
+
+        Args:
+            context: (B, P+1, 3, h, w) uint8, oldest first; the last one is the current frame.
+            trajectory: (B, H, 2) waypoints in metres (x = 1..H, y = cumulative Delta Y, + = left).
+            seed: int or torch.Generator for the initial noise (same seed + same batch -> same frames).
+            n_steps, sampler: override config.edm.n_sampling_steps / config.edm.sampler.
+            return_clip: also return 'clip' (B, P+1+H, 3, h, w) uint8, the context as the sampler kept it.
+        Returns:
+            {'frames': (B, H, 3, h, w) uint8, 'rewards': (B, H) float32[, 'clip']}
+        """
+        cfg = self.config
+        ctx = self._frames(context, cfg.context_frames, 'context')
+        traj = self._trajectory(trajectory, ctx.shape[0])
+        gen = make_generator(seed, self.device)
+        with eval_mode(self):
+            x_ctx = frames_to_float(ctx)
+            emb = self.traj_embed(traj)
+            fn = self.denoise_fn(x_ctx[:, -1], emb)
+            clip = frames_to_uint8(sample(fn, x_ctx, cfg.horizon, cfg.edm, gen, n_steps, sampler))
+            rewards = self.reward_head(clip, traj).float()
+        out = {'frames': clip[:, cfg.context_frames:], 'rewards': rewards}
+        if return_clip:
+            out['clip'] = clip
+        return out
