@@ -6,7 +6,8 @@ clip of P+1 context frames plus ONE noisy frame, conditioned on one waypoint; `i
 out H times, each imagined frame (rounded to uint8, as a recorded frame would be) sliding into the
 next step's context. The same EDM training noise, sampler (n_steps per frame, so H times the
 network calls of DiffDreamer per imagine, each on P+2 instead of P+1+H frames), loss terms and
-reward head are used.
+reward head are used. Measured at the default preset (2 CPU threads): 1.67 M parameters,
+0.67-0.76 s per imagine at batch 1, about 5x DiffDreamer's.
 
 - Waypoint of a step: the step's own (Delta X, Delta Y) = tau_{j+1} - tau_j, i.e. the next
   waypoint expressed relative to the frame being extended (translation only, the convention of

@@ -14,21 +14,23 @@ steers every frame through adaptive GroupNorm (video_unet.py). EDM preconditioni
 few-step sampler are in edm.py, the loss terms in losses.py, the reward head in reward_head.py.
 
 Pixel space, decided by measurement (`python -m i2d_world_model.bench`; torch 2.13 CPU, 2 threads
-of this project's shared 2-core Xeon; min over repeats, since other jobs share the cores and the
-medians ran 1.1x to 10x higher):
+of this project's shared 2-core Xeon; other jobs shared the cores, so the figures are the min over
+repeats, cross-checked as process CPU time / 2; medians under load ran 1.1x to 10x higher):
 
 - default preset, pixel space 64x64 (2x2 patches -> U-Net at 32/16/8): 1.70 M parameters,
-  5.3 GFLOP per denoiser call on the 15-frame clip, 40-45 ms per call, imagine H = 9 with 3 Euler
-  steps + reward head: 145 ms at batch 1 (budget 250 ms), 1.08 s at batch 8 (7.4 imagines/s;
+  5.3 GFLOP per denoiser call on the 15-frame clip, 40-45 ms per call; imagine H = 9 with 3 Euler
+  steps + reward head: 125-150 ms at batch 1 (budget 250 ms), 1.1 s at batch 8 (~7.4 imagines/s;
   larger batches barely raise throughput on 2 cores). Training step (AdamW, batch 8):
-  135 ms per clip, i.e. ~25 k clips per hour.
+  135-150 ms per clip, i.e. ~25 k clips per hour.
 - latent alternative (untrained f = 4 conv autoencoder 3x64x64 <-> 4x16x16, 0.1 M parameters, and a
-  3.0 M-parameter U-Net at 16x16): 109 ms for the same imagine.
-Pixel space is within budget and the latent variant saves only ~25 %, so there is no gain to buy
-with its costs: a second model to train first, its reconstruction error as a ceiling on fidelity
+  3.0 M-parameter U-Net at 16x16): 106-109 ms for the same imagine.
+- the autoregressive baseline (autoregressive.py) at the default preset: 0.67-0.76 s per imagine.
+Pixel space is within budget, and the ~25 % the latent variant saves does not pay for its costs:
+a second model to train first, its reconstruction error as a ceiling on fidelity
 (at 64x64 a distant car is a few pixels, what f = 4 blurs first), and Vista's high-pass structure
 loss acting on latents instead of images. DIAMOND makes the same choice at 64x64.
-Synthetic check (16x16 scrolling textures steered by the trajectory, 800 steps): imagined MSE per
+Synthetic check (16x16 scrolling textures steered by the trajectory; a 16x16 config with
+channels (16, 32), 800 steps of batch 16): imagined MSE (uint8 units) per
 future step 58 -> 500 vs 144 -> 4056 for copying the current frame; with the mirrored trajectory it
 is 2-4x worse than with the true one; the autoregressive baseline starts lower (30) and ends
 higher (1152), the compounding error the paper argues against.
