@@ -18,7 +18,8 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'rule_planner = i2d_policy.rule_planner_node:main'
+            'rule_planner = i2d_policy.rule_planner_node:main',
+            'dpa_policy = i2d_policy.dpa_policy_node:main',
         ],
     },
 )

@@ -1,12 +1,15 @@
 """``drive``: start the stack as separate processes, drive N episodes, print the metrics.
 
-The README's main job. It starts ``sim_bridge``, a planner (``rule_planner`` for now),
-``pid_follower`` and optionally ``bag_recorder`` with the loopback DDS settings on their own
+The README's main job. It starts ``sim_bridge``, a planner (``rule_planner``, the default until
+a trained DPA checkpoint ships, or ``dpa_policy`` with ``--planner dpa``), ``pid_follower`` and
+optionally ``bag_recorder`` with the loopback DDS settings on their own
 ``ROS_DOMAIN_ID``, waits until the graph is connected, then for each episode calls ``sim/reset``
 and follows ``sim/status`` until the episode ends. A node that dies is reported with its output and
 the script exits non-zero; Ctrl-C shuts everything down cleanly.
 
     drive --scenario day_straight --episodes 2 --seed 0 --record runs/bags/demo
+    drive --planner dpa --checkpoint runs/dpa/latest.pt --scenario test_traffic
+    drive --planner dpa --random-init            # wiring smoke test: an untrained actor
 
 Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` and ``<run-dir>/trajectories.png``
 keep them.
@@ -24,6 +27,9 @@ from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
 
 from .processes import NodeDied, NodeSpec, Stack
 
+PLANNERS = ('rule', 'dpa')
+"""--planner choices; 'rule' stays the default until a trained DPA checkpoint ships."""
+
 DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status',
                          'sim/traffic', 'plan', 'cmd')
 
@@ -35,8 +41,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--episodes', type=int, default=1, help='episodes to drive')
     p.add_argument('--seed', type=int, default=0, help='seed of the first episode (+1 per episode)')
     p.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
-    p.add_argument('--planner', choices=('rule',), default='rule',
-                   help="'rule': the privileged rule-based planner")
+    p.add_argument('--planner', choices=PLANNERS, default='rule',
+                   help="'rule': the privileged rule-based planner (reads ground truth); "
+                        "'dpa': the diffusion policy actor on camera frames (needs --checkpoint "
+                        'or --random-init)')
+    p.add_argument('--checkpoint', type=Path, default=None,
+                   help='--planner dpa: the DPA checkpoint (DiffusionPolicyActor.save)')
+    p.add_argument('--random-init', action='store_true',
+                   help='--planner dpa: no checkpoint, an untrained random-init actor (smoke tests)')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
@@ -48,7 +60,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode at most')
     p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
     p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.planner == 'dpa' and (args.checkpoint is None) == (not args.random_init):
+        p.error('--planner dpa needs exactly one of --checkpoint PATH or --random-init')
+    if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init):
+        p.error('--checkpoint and --random-init apply to --planner dpa only')
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        p.error(f'--checkpoint {args.checkpoint}: no such file')
+    return args
+
+
+def planner_spec(args) -> NodeSpec:
+    """The planner node of ``--planner``."""
+    if args.planner == 'dpa':
+        params: dict[str, object] = {'use_sim_time': True, 'replan_mode': 'status'}
+        if args.checkpoint is not None:
+            params['checkpoint'] = str(Path(args.checkpoint).resolve())
+        else:
+            params['allow_random_init'] = True
+        if args.camera_size:  # the actor must take the bridge's frames: a mismatch fails at start
+            params['image_width'], params['image_height'] = args.camera_size
+        return NodeSpec('i2d_policy', 'dpa_policy', parameters=params)
+    return NodeSpec('i2d_policy', 'rule_planner', parameters={'use_sim_time': True})
 
 
 def stack_specs(args) -> list[NodeSpec]:
@@ -60,7 +93,7 @@ def stack_specs(args) -> list[NodeSpec]:
         bridge['ticks_per_policy_step'] = args.ticks_per_policy_step
     specs = [
         NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters=bridge),
-        NodeSpec('i2d_policy', 'rule_planner', parameters={'use_sim_time': True}),
+        planner_spec(args),
         NodeSpec('i2d_control', 'pid_follower',
                  parameters={'use_sim_time': True, 'lockstep': args.mode == 'lockstep'}),
     ]
@@ -75,8 +108,11 @@ def expected_subscriptions(args) -> list[tuple[str, str]]:
     """(topic, subscribing node) pairs that must exist before the first episode starts."""
     pairs = [('cmd', 'sim_bridge'), ('plan', 'sim_bridge'), ('plan', 'pid_follower'),
              ('odom', 'pid_follower'), ('sim/status', 'pid_follower'),
-             ('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner'),
              ('sim/status', 'drive'), ('odom', 'drive')]
+    if getattr(args, 'planner', 'rule') == 'dpa':
+        pairs += [('camera/image_raw', 'dpa_policy'), ('sim/status', 'dpa_policy')]
+    else:
+        pairs += [('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')]
     if args.record is not None:
         pairs += [(t, 'bag_recorder') for t in args.record_topics]
     return pairs
