@@ -167,3 +167,32 @@ def test_stack_listens_on_loopback_only(tmp_path):
             os.environ.pop('ROS_DOMAIN_ID', None)
         else:
             os.environ['ROS_DOMAIN_ID'] = old
+
+
+def test_ctrl_c_shuts_the_stack_down(tmp_path):
+    import signal
+    import time
+
+    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--quiet',
+           '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
+           '--record', str(tmp_path / 'bag')]
+    proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    deadline = time.monotonic() + 60
+    lines = []
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if 'graph connected' in line:
+            break
+    time.sleep(2.0)  # let it drive a little
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, ''.join(lines) + out
+    logs = tmp_path / 'run' / 'logs'
+    pids_alive = subprocess.run(['pgrep', '-f', str(tmp_path)], capture_output=True, text=True).stdout.split()
+    assert not pids_alive, f'processes left running: {pids_alive}'
+    # The recorder closed its bag on the way down: it is complete and readable.
+    bag = read_bag(tmp_path / 'bag')
+    assert len(bag['sim/status']) > 10
+    assert logs.is_dir()
