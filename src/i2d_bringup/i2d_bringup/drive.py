@@ -91,6 +91,7 @@ def stack_specs(args) -> list[NodeSpec]:
         bridge['camera_width'], bridge['camera_height'] = args.camera_size
     if args.ticks_per_policy_step:
         bridge['ticks_per_policy_step'] = args.ticks_per_policy_step
+    bridge['required_subscribers'] = required_subscribers(args)
     specs = [
         NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters=bridge),
         planner_spec(args),
@@ -116,6 +117,19 @@ def expected_subscriptions(args) -> list[tuple[str, str]]:
     if args.record is not None:
         pairs += [(t, 'bag_recorder') for t in args.record_topics]
     return pairs
+
+
+BRIDGE_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status', 'sim/traffic', 'clock')
+
+
+def required_subscribers(args) -> list[str]:
+    """'topic:count' of the bridge's topics: it starts no episode before they are all matched, so
+    no node (the recorder included) misses the first tick."""
+    counts: dict[str, int] = {}
+    for topic, _node in expected_subscriptions(args):
+        if topic in BRIDGE_TOPICS:
+            counts[topic] = counts.get(topic, 0) + 1
+    return [f'{t}:{n}' for t, n in sorted(counts.items())]
 
 
 def main(argv=None) -> int:
@@ -165,7 +179,7 @@ def main(argv=None) -> int:
     finally:
         client.destroy_node()
         rclpy.try_shutdown()
-        codes = stack.stop()
+        codes = stack.stop(last=('bag_recorder',), drain=1.0)
         bad = {n: c for n, c in codes.items() if c not in (0, -2, 130, None)}
         if bad and code == 0:
             print(f'drive: nodes exited uncleanly: {bad}', file=sys.stderr)

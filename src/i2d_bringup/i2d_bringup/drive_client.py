@@ -12,6 +12,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from i2d_interfaces.msg import StepStatus
 from i2d_interfaces.srv import ResetEpisode
 from i2d_sim_bridge.metrics import EpisodeResult
+from i2d_sim_bridge.sim_bridge_node import NOT_READY
 
 from .processes import Stack
 
@@ -77,6 +78,8 @@ class DriveClient(Node):
                 raise TimeoutError('sim/reset did not answer')
             self._spin(0.05)
         res = fut.result()
+        if not res.success and res.message.startswith(NOT_READY) and time.monotonic() < deadline:
+            return self.reset(scenario, seed, timeout=deadline - time.monotonic())
         if not res.success:
             raise RuntimeError(f'sim/reset refused: {res.message}')
         return int(res.episode)

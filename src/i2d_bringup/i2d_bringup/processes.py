@@ -95,10 +95,26 @@ class Stack:
     def pids(self) -> dict[str, int]:
         return {name: p.pid for name, p in self.procs.items()}
 
-    def stop(self, grace: float = 5.0) -> dict[str, int]:
-        """Stop every node; returns their exit codes."""
+    def stop(self, grace: float = 5.0, last: Sequence[str] = (), drain: float = 0.0) -> dict[str, int]:
+        """Stop every node; returns their exit codes.
+
+        The nodes named in ``last`` (the recorder) are stopped after the others, ``drain`` seconds
+        later, so messages already in flight to them when the publishers stopped still arrive.
+        """
+        first = [p for n, p in self.procs.items() if n not in last]
+        later = [p for n, p in self.procs.items() if n in last]
+        self._signal_all(first, grace)
+        if later:
+            time.sleep(drain)
+            self._signal_all(later, grace)
+        for log in self._logs.values():
+            log.close()
+        return {name: p.returncode for name, p in self.procs.items()}
+
+    @staticmethod
+    def _signal_all(procs, grace: float) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-            alive = [p for p in self.procs.values() if p.poll() is None]
+            alive = [p for p in procs if p.poll() is None]
             if not alive:
                 break
             for p in alive:
@@ -109,6 +125,3 @@ class Stack:
             deadline = time.monotonic() + grace
             while time.monotonic() < deadline and any(p.poll() is None for p in alive):
                 time.sleep(0.05)
-        for log in self._logs.values():
-            log.close()
-        return {name: p.returncode for name, p in self.procs.items()}

@@ -67,7 +67,10 @@ PARAMS = (
     ParamSpec('camera_width', 'camera image width (px)', (16, 1024), True),
     ParamSpec('camera_height', 'camera image height (px)', (16, 1024), True),
     ParamSpec('camera_fov_deg', 'camera horizontal field of view (deg)', (20.0, 170.0), True),
+    ParamSpec('required_subscribers', "'topic:count' entries: sim/reset is refused until each of "
+              "these published topics has that many matched subscriptions (entry scripts set it)"),
 )
+NOT_READY = 'not all subscribers matched yet'
 
 
 class SimBridgeNode(Node):
@@ -80,12 +83,14 @@ class SimBridgeNode(Node):
                     'wait_for_plan': True,
                     'ticks_per_policy_step': default_env.ticks_per_policy_step,
                     'camera_width': default_cam.width, 'camera_height': default_cam.height,
-                    'camera_fov_deg': float(default_cam.fov_deg)}
+                    'camera_fov_deg': float(default_cam.fov_deg),
+                    'required_subscribers': ['']}
         p = {spec.name: declare(self, spec, defaults[spec.name]) for spec in PARAMS}
         # Parameters read on every tick, kept as attributes (updated in _on_set_parameters).
         self.lockstep_timeout = float(p['lockstep_timeout'])
         self.wait_for_plan = bool(p['wait_for_plan'])
         self.auto_reset = bool(p['auto_reset'])
+        self.required = _parse_required(p['required_subscribers'])
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         mode = p['mode']
@@ -149,7 +154,20 @@ class SimBridgeNode(Node):
         self.sim_ns += int(round(self.env.config.dt * 1e9))
         self._publish_tick(frame, status)
 
+    def _unmatched(self) -> list[str]:
+        pubs = {'camera/image_raw': self.pub_image, 'camera/camera_info': self.pub_info,
+                'odom': self.pub_odom, 'sim/status': self.pub_status,
+                'sim/traffic': self.pub_traffic, 'clock': self.pub_clock}
+        return [f'{topic} {pubs[topic].get_subscription_count()}/{count}'
+                for topic, count in self.required.items()
+                if pubs[topic].get_subscription_count() < count]
+
     def _on_reset(self, request, response):
+        unmatched = self._unmatched()
+        if unmatched:
+            response.success = False
+            response.message = f'{NOT_READY}: {", ".join(unmatched)}'
+            return response
         name = request.scenario or None
         if name is not None:
             try:
@@ -263,6 +281,20 @@ class SimBridgeNode(Node):
             elif p.name == 'auto_reset':
                 self.auto_reset = bool(p.value)
         return SetParametersResult(successful=True)
+
+
+def _parse_required(entries) -> dict[str, int]:
+    published = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status', 'sim/traffic', 'clock')
+    out: dict[str, int] = {}
+    for entry in entries:
+        if not entry:
+            continue
+        topic, _, count = entry.rpartition(':')
+        if topic not in published or not count.isdigit():
+            raise ValueError(f"required_subscribers entry {entry!r} is not 'topic:count' with "
+                             f'topic one of {published}')
+        out[topic] = int(count)
+    return out
 
 
 def _odometry(env: DrivingEnv, stamp: Time) -> Odometry:
