@@ -1,0 +1,305 @@
+"""World-model training clips from recorded rosbags (paper III-B, "Training of DiffDreamer"), ROS-free.
+
+    ds = BagClipDataset('data/bags', past_frames=5, horizon=9, size=(64, 64))
+    item = ds[i]   # {'frames': (P+1+H, 3, h, w) uint8, 'trajectory': (H, 2) float32,
+                   #  'rewards': (H,) float32}  -> DiffDreamer.loss after default collation
+
+Alignment (NOTES.md section 5, at the policy-step spacing):
+- A policy step starts on a `plan_due` tick of `sim/status` (every `ticks_per_policy_step` ticks).
+  Its frame is the `camera/image_raw` message with the tick's stamp, its action the `plan`
+  (nav_msgs/Path, H poses in base_link) with the same stamp, as (H, 2) waypoints (x, y) in metres.
+- Its reward is the sum of the per-tick `StepStatus.reward` of the ticks *after* the plan_due tick
+  up to and including the next plan_due tick: StepStatus.reward is the reward of the transition that
+  led to its tick, so the ticks s+1 .. s+T (T = ticks_per_policy_step) hold the rewards earned while
+  the action of tick s was driven. A policy step cut short by the episode's end sums the ticks it has.
+- A clip at policy step t holds the frames of steps t-P .. t+H, the plan of step t (the world model's
+  `trajectory`) and the rewards of steps t .. t+H-1 (reward k led to future frame k). Every one of
+  those steps lies in one episode (same `StepStatus.episode`, steps increasing from the episode's
+  step 0) and has its frame; step t has its plan and its reward window is complete.
+
+Loading: each bag is decoded once into `<cache_dir>/<bag name>-<key>.npz` (plan_due frames uint8 at
+the recorded size, plans, rewards, episode ids, ticks, stamps); the key hashes the bag's file sizes
+and mtimes, so a re-recorded bag is decoded again and an unchanged one never. A bag that cannot be
+read (corrupt, truncated, no metadata) is reported with `logging.warning` naming it and skipped;
+the other bags are used.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+IMAGE_TOPIC = 'camera/image_raw'
+STATUS_TOPIC = 'sim/status'
+PLAN_TOPIC = 'plan'
+
+__all__ = ['BagClipDataset', 'BagSteps', 'bag_cache_key', 'decode_bag', 'find_bags', 'load_bag_steps',
+           'resize_frames']
+
+
+@dataclass
+class BagSteps:
+    """The policy steps of one bag, in tick order (N = plan_due ticks found)."""
+
+    name: str
+    """The bag's folder name."""
+    frames: np.ndarray
+    """(N, h, w, 3) uint8 camera frames of the plan_due ticks (zeros where `has_frame` is False)."""
+    has_frame: np.ndarray
+    """(N,) bool: a camera frame with the tick's stamp was recorded."""
+    plans: np.ndarray
+    """(N, H, 2) float32 plan waypoints (x, y) in base_link (zeros where `has_plan` is False)."""
+    has_plan: np.ndarray
+    """(N,) bool: a plan with the tick's stamp was recorded."""
+    rewards: np.ndarray
+    """(N,) float32 reward of the policy step: sum of StepStatus.reward over ticks (s, next plan_due]."""
+    reward_complete: np.ndarray
+    """(N,) bool: every tick of the reward window was recorded (the next plan_due tick was reached)."""
+    episode: np.ndarray
+    """(N,) int64 StepStatus.episode."""
+    tick: np.ndarray
+    """(N,) int64 StepStatus.step (tick index inside the episode)."""
+    stamp: np.ndarray
+    """(N,) int64 header stamp in ns."""
+
+    def __len__(self) -> int:
+        return len(self.stamp)
+
+
+def _stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _image_array(msg) -> np.ndarray:
+    """(h, w, 3) uint8 from a rosbags-deserialized sensor_msgs/Image (rgb8/bgr8), cv_bridge style."""
+    h, w = int(msg.height), int(msg.width)
+    data = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    step = int(msg.step) or len(data) // max(h, 1)
+    if msg.encoding not in ('rgb8', 'bgr8'):
+        raise ValueError(f'unsupported image encoding {msg.encoding!r}')
+    img = data[:h * step].reshape(h, step)[:, :w * 3].reshape(h, w, 3)
+    if msg.encoding == 'bgr8':
+        img = img[:, :, ::-1]
+    return np.ascontiguousarray(img)
+
+
+def find_bags(root: str | os.PathLike) -> list[Path]:
+    """Bag folders (those with a metadata.yaml) at or below `root`, sorted; `.partial` ones excluded."""
+    root = Path(root)
+    if (root / 'metadata.yaml').exists():
+        return [root]
+    return sorted(p.parent for p in root.rglob('metadata.yaml') if not p.parent.name.endswith('.partial'))
+
+
+def bag_cache_key(bag: str | os.PathLike) -> str:
+    """Hash of the names, sizes and mtimes of the bag's files (a changed bag gets a new key)."""
+    h = hashlib.sha1(f'v{CACHE_VERSION}'.encode())
+    for f in sorted(Path(bag).iterdir()):
+        if f.is_file():
+            st = f.stat()
+            h.update(f'{f.name}:{st.st_size}:{st.st_mtime_ns};'.encode())
+    return h.hexdigest()[:16]
+
+
+def decode_bag(bag: str | os.PathLike) -> BagSteps:
+    """Read one bag and align frames, plans and statuses of its plan_due ticks by stamp."""
+    from rosbags.highlevel import AnyReader
+
+    bag = Path(bag)
+    statuses: list[tuple[int, int, int, bool, float]] = []  # (stamp, episode, tick, plan_due, reward)
+    images: dict[int, np.ndarray] = {}
+    plans: dict[int, np.ndarray] = {}
+    with AnyReader([bag]) as reader:  # message definitions come from the bag
+        conns = [c for c in reader.connections if c.topic.lstrip('/') in (IMAGE_TOPIC, STATUS_TOPIC, PLAN_TOPIC)]
+        topics = {c.topic.lstrip('/') for c in conns}
+        missing = {IMAGE_TOPIC, STATUS_TOPIC, PLAN_TOPIC} - topics
+        if missing:
+            raise ValueError(f'topics missing: {sorted(missing)}')
+        for conn, _t, raw in reader.messages(connections=conns):
+            topic = conn.topic.lstrip('/')
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamp = _stamp_ns(msg.header)
+            if topic == STATUS_TOPIC:
+                statuses.append((stamp, int(msg.episode), int(msg.step), bool(msg.plan_due), float(msg.reward)))
+            elif topic == IMAGE_TOPIC:
+                images[stamp] = _image_array(msg)
+            else:
+                plans[stamp] = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses],
+                                        dtype=np.float32)
+    statuses.sort(key=lambda s: s[0])  # tick order; clock continues across episodes
+    frame_shape = next(iter(images.values())).shape if images else (0, 0, 3)
+    horizon = max((len(p) for p in plans.values()), default=0)
+    rows = []
+    for i, (stamp, ep, tick, due, _r) in enumerate(statuses):
+        if not due:
+            continue
+        # reward window: ticks after this one, same episode, up to and including the next plan_due
+        total, complete = 0.0, False
+        for stamp2, ep2, tick2, due2, r2 in statuses[i + 1:]:
+            if ep2 != ep or tick2 <= tick:
+                break  # episode boundary: the window is cut short
+            total += r2
+            if due2:
+                complete = True
+                break
+        rows.append((stamp, ep, tick, total, complete))
+    n = len(rows)
+    out = BagSteps(
+        name=bag.name,
+        frames=np.zeros((n, *frame_shape), np.uint8), has_frame=np.zeros(n, bool),
+        plans=np.zeros((n, horizon, 2), np.float32), has_plan=np.zeros(n, bool),
+        rewards=np.array([r[3] for r in rows], np.float32), reward_complete=np.array([r[4] for r in rows], bool),
+        episode=np.array([r[1] for r in rows], np.int64), tick=np.array([r[2] for r in rows], np.int64),
+        stamp=np.array([r[0] for r in rows], np.int64))
+    for k, (stamp, *_rest) in enumerate(rows):
+        img = images.get(stamp)
+        if img is not None and img.shape == frame_shape:
+            out.frames[k], out.has_frame[k] = img, True
+        plan = plans.get(stamp)
+        if plan is not None and len(plan) == horizon:
+            out.plans[k], out.has_plan[k] = plan, True
+    return out
+
+
+_FIELDS = ('frames', 'has_frame', 'plans', 'has_plan', 'rewards', 'reward_complete', 'episode', 'tick', 'stamp')
+
+
+def load_bag_steps(bag: str | os.PathLike, cache_dir: str | os.PathLike | None) -> tuple[BagSteps, bool]:
+    """(steps, from_cache): the cached decode of `bag` if its key matches, else decode and cache it."""
+    bag = Path(bag)
+    if cache_dir is None:
+        return decode_bag(bag), False
+    cache_dir = Path(cache_dir)
+    path = cache_dir / f'{bag.name}-{bag_cache_key(bag)}.npz'
+    if path.exists():
+        try:
+            with np.load(path) as z:
+                return BagSteps(name=bag.name, **{k: z[k] for k in _FIELDS}), True
+        except Exception as exc:  # a damaged cache file: decode again
+            log.warning('world-model cache %s unreadable (%s); decoding %s again', path, exc, bag)
+    steps = decode_bag(bag)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    for old in cache_dir.glob(f'{bag.name}-*.npz'):  # stale entries of this bag
+        old.unlink(missing_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix='.npz.tmp')
+    with os.fdopen(fd, 'wb') as f:
+        np.savez(f, **{k: getattr(steps, k) for k in _FIELDS})
+    os.replace(tmp, path)
+    return steps, False
+
+
+def resize_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """(..., h, w, 3) uint8 -> (..., H', W', 3): box filter for integer down-factors, else nearest."""
+    if size is None:
+        return frames
+    out_h, out_w = size
+    h, w = frames.shape[-3:-1]
+    if (h, w) == (out_h, out_w):
+        return frames
+    if h % out_h == 0 and w % out_w == 0:
+        fh, fw = h // out_h, w // out_w
+        x = frames.reshape(*frames.shape[:-3], out_h, fh, out_w, fw, 3).astype(np.float32)
+        return np.round(x.mean(axis=(-4, -2))).astype(np.uint8)
+    rows = (np.arange(out_h) * h // out_h)
+    cols = (np.arange(out_w) * w // out_w)
+    return frames[..., rows[:, None], cols[None, :], :]
+
+
+class BagClipDataset(Dataset):
+    """Clips (o_{t-P..t+H}, a_t, r_{t..t+H-1}) over the bags in a folder, indexed from memory.
+
+    Args:
+        bags: a folder holding bag folders (searched recursively), one bag folder, or a list of them.
+        past_frames, horizon: P and H (WorldModelConfig.past_frames / horizon).
+        size: (height, width) the frames are resized to, or None to keep the recorded size.
+        cache_dir: where the per-bag .npz caches live (default `<folder>/.wm_cache`); None = no cache.
+        stride: policy steps between the starts of consecutive clips.
+        episodes: keep only clips whose (bag name, episode) is in this set (held-out splits).
+    """
+
+    def __init__(self, bags: str | os.PathLike | Sequence[str | os.PathLike], past_frames: int = 5,
+                 horizon: int = 9, size: tuple[int, int] | None = None,
+                 cache_dir: str | os.PathLike | None = 'auto', stride: int = 1,
+                 episodes: set[tuple[str, int]] | None = None):
+        if isinstance(bags, (str, os.PathLike)):
+            root = Path(bags)
+            bag_list = find_bags(root)
+            if cache_dir == 'auto':
+                cache_dir = (root.parent if (root / 'metadata.yaml').exists() else root) / '.wm_cache'
+        else:
+            bag_list = [Path(b) for b in bags]
+            if cache_dir == 'auto':
+                cache_dir = (bag_list[0].parent / '.wm_cache') if bag_list else None
+        self.past_frames, self.horizon, self.size = past_frames, horizon, size
+        self.steps: list[BagSteps] = []
+        self.skipped: list[str] = []
+        self.cache_hits = 0
+        for bag in bag_list:
+            try:
+                steps, hit = load_bag_steps(bag, cache_dir)
+            except Exception as exc:  # corrupt / truncated / not a bag: report it, use the rest
+                log.warning('skipping bag %s: %s: %s', bag, type(exc).__name__, exc)
+                self.skipped.append(str(bag))
+                continue
+            self.cache_hits += int(hit)
+            if len(steps) and steps.plans.shape[1] != horizon:
+                log.warning('skipping bag %s: its plans have %d waypoints, the world model needs H = %d',
+                            bag, steps.plans.shape[1], horizon)
+                self.skipped.append(str(bag))
+                continue
+            self.steps.append(steps)
+        self.index: list[tuple[int, int]] = []  # (bag, policy step t)
+        for b, s in enumerate(self.steps):
+            for t in valid_clip_starts(s, past_frames, horizon)[::stride]:
+                if episodes is None or (s.name, int(s.episode[t])) in episodes:
+                    self.index.append((b, int(t)))
+
+    def episode_keys(self) -> list[tuple[str, int]]:
+        """Sorted (bag name, episode) pairs that have at least one clip."""
+        return sorted({(self.steps[b].name, int(self.steps[b].episode[t])) for b, t in self.index})
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def clip(self, i: int) -> dict[str, np.ndarray]:
+        """Numpy clip i with its provenance: frames (F, h, w, 3), trajectory, rewards, stamps, episode."""
+        b, t = self.index[i]
+        s = self.steps[b]
+        P, H = self.past_frames, self.horizon
+        sl = slice(t - P, t + H + 1)
+        return {'frames': resize_frames(s.frames[sl], self.size), 'trajectory': s.plans[t],
+                'rewards': s.rewards[t:t + H], 'stamps': s.stamp[sl], 'episode': int(s.episode[t]),
+                'bag': s.name}
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        c = self.clip(i)
+        return {'frames': torch.from_numpy(np.ascontiguousarray(c['frames'].transpose(0, 3, 1, 2))),
+                'trajectory': torch.from_numpy(c['trajectory'].copy()),
+                'rewards': torch.from_numpy(c['rewards'].copy())}
+
+
+def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int) -> np.ndarray:
+    """Policy steps t whose clip t-P .. t+H lies in one episode with every frame, plan_t and rewards."""
+    P, H = past_frames, horizon
+    n = len(s)
+    starts = []
+    for t in range(P, n - H):
+        sl = slice(t - P, t + H + 1)
+        ep, ticks = s.episode[sl], s.tick[sl]
+        if not (np.all(ep == ep[0]) and np.all(np.diff(ticks) > 0)):
+            continue  # crosses an episode boundary (or a reset inside one episode id)
+        if not (s.has_frame[sl].all() and s.has_plan[t] and s.reward_complete[t:t + H].all()):
+            continue
+        starts.append(t)
+    return np.array(starts, dtype=np.int64)

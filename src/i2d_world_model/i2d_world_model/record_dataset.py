@@ -1,0 +1,89 @@
+"""Record a world-model training set by driving the stack: one bag per (scenario, seed).
+
+    python -m i2d_world_model.record_dataset --out data/bags \\
+        --scenarios test_traffic day_straight --seeds 0 1 2 --episodes 1 [--planner dpa --random-init]
+
+Each run calls the `drive` entry script (`python -m i2d_bringup.drive`) with `--record
+<out>/<scenario>_s<seed>` on a free ROS domain; the bag holds `camera/image_raw`, `sim/status` and
+`plan` among the default topics, which is what `dataset.BagClipDataset` reads. A bag that exists
+already is kept and skipped (rerunning the command fills in what is missing). Planner options are
+passed through to `drive`.
+
+Exploration noise on the rule planner's plans is not offered: the rule planner has no noise
+parameter and `drive` no hook to insert one; adding it means a parameter on `rule_planner_node`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument('--out', type=Path, required=True, help='folder the bags are written into')
+    p.add_argument('--scenarios', nargs='+', default=['test_traffic', 'day_straight'], help='scenario names')
+    p.add_argument('--seeds', nargs='+', type=int, default=[0], help='first-episode seed of each run')
+    p.add_argument('--episodes', type=int, default=1, help='episodes per (scenario, seed) run')
+    p.add_argument('--planner', choices=['rule', 'dpa'], default='rule', help='passed to drive')
+    p.add_argument('--checkpoint', type=Path, default=None, help='--planner dpa: passed to drive')
+    p.add_argument('--random-init', action='store_true', help='--planner dpa: passed to drive')
+    p.add_argument('--camera-size', nargs=2, type=int, metavar=('W', 'H'), default=None, help='passed to drive')
+    p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode (drive)')
+    return p.parse_args(argv)
+
+
+def drive_command(args: argparse.Namespace, scenario: str, seed: int, bag: Path, run_dir: Path) -> list[str]:
+    """The `drive` command line for one recorded run."""
+    from i2d_common.dds import free_domain_id
+
+    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', scenario, '--episodes', str(args.episodes),
+           '--seed', str(seed), '--record', str(bag), '--run-dir', str(run_dir), '--quiet', '--no-plot',
+           '--domain-id', str(free_domain_id()), '--episode-timeout', str(args.episode_timeout),
+           '--planner', args.planner]
+    if args.checkpoint is not None:
+        cmd += ['--checkpoint', str(args.checkpoint)]
+    if args.random_init:
+        cmd.append('--random-init')
+    if args.camera_size is not None:
+        cmd += ['--camera-size', *map(str, args.camera_size)]
+    return cmd
+
+
+def main(argv=None) -> int:
+    from i2d_common.dds import ros_environment
+
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    summary_path = args.out / 'record_summary.json'
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else []
+    failures = 0
+    for scenario in args.scenarios:
+        for seed in args.seeds:
+            name = f'{scenario}_s{seed}'
+            bag, run_dir = args.out / name, args.out / '.runs' / name
+            if bag.exists():
+                print(f'record_dataset: {bag} exists, kept', flush=True)
+                continue
+            t0 = time.monotonic()
+            proc = subprocess.run(drive_command(args, scenario, seed, bag, run_dir), env=ros_environment(),
+                                  capture_output=True, text=True)
+            dt = time.monotonic() - t0
+            if proc.returncode != 0:
+                failures += 1
+                print(f'record_dataset: {name} FAILED (exit {proc.returncode}, {dt:.0f} s):\n'
+                      f'{proc.stdout[-2000:]}{proc.stderr[-2000:]}', file=sys.stderr, flush=True)
+                continue
+            line = next((ln for ln in proc.stdout.splitlines() if ln.startswith('summary:')), '')
+            print(f'record_dataset: {name} recorded in {dt:.0f} s; {line}', flush=True)
+            summary.append({'bag': name, 'seconds': round(dt, 1), 'summary': line})
+    summary_path.write_text(json.dumps(summary, indent=1))
+    return 1 if failures else 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,491 @@
+"""Train DiffDreamer on recorded bags (paper III-B, "Training of DiffDreamer").
+
+    python -m i2d_world_model.train_world_model --bags data/bags --preset default --out runs/wm/default
+    python -m i2d_world_model.train_world_model --bags data/bags --out runs/wm/default --resume
+    torchrun --nproc_per_node 2 -m i2d_world_model.train_world_model --bags data/bags --preset tiny --out ...
+
+Data: `dataset.BagClipDataset` (policy-step clips, per-bag .npz cache). Held-out split by episode
+(`--val-episodes`: the last N (bag, episode) pairs in sorted order) or by bag (`--val-bags`).
+
+Writes into --out (rank 0 only):
+    log.csv             one row per --log-every steps: step, epoch, time, lr, clips/s and every loss term
+    tb/                 TensorBoard events, only when torch.utils.tensorboard imports
+    samples/step_XXXXXX.png  context | ground truth | imagined, one held-out clip per row
+    train_state.pt      resume state: model, optimizer, step, epoch, RNG states, args (atomic write)
+    model.pt            DiffDreamer.save checkpoint for the node / evaluation (atomic write)
+    loss_curves.png     every loss term over the steps (train_world_model.plot_log), at the end
+    ranks.json          sha1 of the final parameters on every rank (equal under DDP)
+    args.json, data.json
+
+Distributed: under torchrun (WORLD_SIZE > 1) the model is wrapped in DistributedDataParallel (gloo on
+CPU, nccl on CUDA), each rank reads its shard through a DistributedSampler, rank 0 writes.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler
+
+from . import config as C
+from .dataset import BagClipDataset
+from .world_model import DiffDreamer
+
+
+@dataclass
+class Args:
+    bags: str = 'data/bags'
+    """Folder of bag folders (searched recursively) recorded with record_dataset / drive --record."""
+    out: str = 'runs/wm/run'
+    """Output folder: log.csv, samples/, train_state.pt, model.pt."""
+    preset: str = 'tiny'
+    """World-model preset: tiny | default | large (config.py)."""
+    cache_dir: str = ''
+    """Per-bag .npz cache folder ('' = <bags>/.wm_cache)."""
+    batch_size: int = 8
+    """Clips per optimizer step per process."""
+    lr: float = 3e-4
+    """AdamW learning rate after warm-up."""
+    weight_decay: float = 1e-2
+    """AdamW weight decay."""
+    warmup_steps: int = 100
+    """Linear learning-rate warm-up steps."""
+    grad_clip: float = 1.0
+    """Global gradient-norm clip (0 = off)."""
+    steps: int = 100_000
+    """Stop after this many optimizer steps (in total, counting resumed ones)."""
+    max_minutes: float = 0.0
+    """Also stop after this many wall minutes of this invocation (0 = no limit)."""
+    val_episodes: int = 1
+    """Hold out the last N (bag, episode) pairs (sorted) for validation and samples."""
+    val_bags: str = ''
+    """Comma-separated bag names to hold out instead of episodes (overrides --val-episodes)."""
+    val_batches: int = 4
+    """Batches of the held-out set per validation."""
+    stride: int = 1
+    """Policy steps between consecutive clip starts."""
+    log_every: int = 10
+    """Steps between progress lines and log.csv rows."""
+    eval_every: int = 200
+    """Steps between validation losses and sample pictures."""
+    ckpt_every: int = 200
+    """Steps between checkpoints (one is always written at the end)."""
+    samples: int = 2
+    """Held-out clips drawn in each sample picture."""
+    workers: int = 0
+    """DataLoader worker processes (clips are indexed from memory; 0 is usually fastest here)."""
+    seed: int = 0
+    """Seed of the model init, the data order and the noise."""
+    device: str = 'auto'
+    """'auto' (cuda if available), 'cpu' or 'cuda'."""
+    threads: int = 0
+    """torch CPU threads per process (0 = leave torch's default)."""
+    reward_bias_init: bool = True
+    """Fresh runs: start the reward head's output bias at the mean training reward (a policy step
+    earns ~11, so from a zero bias the reward term would dominate the loss for thousands of steps)."""
+    resume: bool = False
+    """Continue from <out>/train_state.pt (model, optimizer, step, RNG)."""
+
+
+def parse_args(argv=None) -> Args:
+    """argparse over the Args fields; each field's docstring is its help."""
+    import ast
+    import inspect
+
+    docs: dict[str, str] = {}
+    tree = ast.parse(inspect.getsource(Args))
+    body = tree.body[0].body
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            docs[a.target.id] = b.value.value
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(Args)
+    for f in dataclasses.fields(Args):
+        flag = '--' + f.name.replace('_', '-')
+        if hints[f.name] is bool:
+            p.add_argument(flag, action='store_true' if not f.default else argparse.BooleanOptionalAction,
+                           default=f.default, help=docs.get(f.name))
+        else:
+            p.add_argument(flag, type=hints[f.name], default=f.default, help=docs.get(f.name))
+    ns = p.parse_args(argv)
+    args = Args(**vars(ns))
+    if args.preset not in ('tiny', 'default', 'large'):
+        p.error(f'--preset must be tiny, default or large, got {args.preset!r}')
+    return args
+
+
+class LossModule(nn.Module):
+    """forward(batch) = model.loss(batch), so that DistributedDataParallel's hooks see the call."""
+
+    def __init__(self, model: DiffDreamer):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        return self.model.loss(batch)
+
+
+def plot_log(csv_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
+    """Loss curves from log.csv: one panel per loss term, training (and held-out where logged)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    terms = ['loss', 'diffusion', 'dynamics', 'structure', 'reward']
+    fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))
+    for ax, term in zip(axes, terms):
+        for prefix, style in (('', '-'), ('val_', 'o-')):
+            pts = [(int(r['step']), float(r[prefix + term])) for r in rows if r.get(prefix + term)]
+            if pts:
+                ax.plot(*zip(*pts), style, ms=3, label='held-out' if prefix else 'train')
+        ax.set_title(term)
+        ax.set_xlabel('step')
+        ax.set_yscale('log')
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=90)
+    plt.close(fig)
+
+
+def parameter_digest(model: nn.Module) -> str:
+    """sha1 of every parameter's bytes in state_dict order (equal on all DDP ranks after a step)."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for name, p in model.state_dict().items():
+        h.update(name.encode())
+        h.update(p.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """torch.save into a temporary file in the same folder, then os.replace onto `path`."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix='.tmp')
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def rng_state() -> dict:
+    st = {'python': random.getstate(), 'numpy': np.random.get_state(), 'torch': torch.get_rng_state()}
+    if torch.cuda.is_available():
+        st['cuda'] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def set_rng_state(st: dict) -> None:
+    random.setstate(st['python'])
+    np.random.set_state(st['numpy'])
+    torch.set_rng_state(st['torch'])
+    if 'cuda' in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st['cuda'])
+
+
+def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagClipDataset, BagClipDataset, dict]:
+    """(train, held-out, description): held out by bag (--val-bags) or by the last N episodes."""
+    common = dict(past_frames=cfg.past_frames, horizon=cfg.horizon, size=(cfg.frame_shape[1], cfg.frame_shape[2]),
+                  cache_dir=cache_dir, stride=args.stride)
+    full = BagClipDataset(args.bags, **common)
+    keys = full.episode_keys()
+    if not keys:
+        raise SystemExit(f'train_world_model: no clips in {args.bags} (skipped bags: {full.skipped})')
+    if args.val_bags:
+        names = set(args.val_bags.split(','))
+        val_keys = {k for k in keys if k[0] in names}
+    else:
+        val_keys = set(keys[-args.val_episodes:]) if 0 < args.val_episodes < len(keys) else set()
+    train_keys = set(keys) - val_keys
+    if not val_keys:  # one episode only: validate on the training data, and say so
+        val_keys = set(keys)
+    train = BagClipDataset(args.bags, episodes=train_keys, **common)
+    val = BagClipDataset(args.bags, episodes=val_keys, **common)
+    info = {'bags': len(full.steps), 'skipped_bags': full.skipped, 'episodes': len(keys), 'clips': len(full),
+            'train_clips': len(train), 'val_clips': len(val),
+            'val_episodes': [list(k) for k in sorted(val_keys)],
+            'val_is_train': not (set(keys) - val_keys) or val_keys == set(keys)}
+    return train, val, info
+
+
+def sample_picture(model: DiffDreamer, val: BagClipDataset, n: int, path: Path, seed: int = 0) -> None:
+    """PNG: per held-out clip one row: the P+1 context frames | H ground-truth frames | H imagined."""
+    from PIL import Image
+
+    cfg = model.config
+    idx = np.linspace(0, len(val) - 1, num=min(n, len(val))).round().astype(int)
+    items = [val[int(i)] for i in idx]
+    frames = torch.stack([it['frames'] for it in items])  # (n, F, 3, h, w)
+    traj = torch.stack([it['trajectory'] for it in items])
+    ctx = frames[:, :cfg.context_frames]
+    out = model.imagine(ctx.to(model.device), traj.to(model.device), seed=seed)
+    imag = out['frames'].cpu()  # (n, H, 3, h, w)
+    _, _, h, w = frames.shape[1:]
+    gap = max(2, w // 8)
+    scale = max(1, 64 // h)
+
+    def strip(x):  # (k, 3, h, w) -> (h, k*(w+1), 3)
+        tiles = [np.pad(f.permute(1, 2, 0).numpy(), ((0, 0), (0, 1), (0, 0)), constant_values=255) for f in x]
+        return np.concatenate(tiles, axis=1)
+
+    rows = []
+    for k in range(len(items)):
+        parts = [strip(ctx[k]), np.full((h, gap, 3), 255, np.uint8), strip(frames[k, cfg.context_frames:]),
+                 np.full((h, gap, 3), 255, np.uint8), strip(imag[k])]
+        rows.append(np.concatenate(parts, axis=1))
+        rows.append(np.full((2, rows[-1].shape[1], 3), 255, np.uint8))
+    img = np.concatenate(rows, axis=0)
+    img = img.repeat(scale, 0).repeat(scale, 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.tmp.png')
+    Image.fromarray(img).save(tmp)
+    os.replace(tmp, path)
+
+
+@torch.no_grad()
+def validate(model: DiffDreamer, loader: DataLoader, batches: int, seed: int) -> dict[str, float]:
+    """Mean loss terms over the first `batches` held-out batches, with fixed noise (comparable over time)."""
+    sums: dict[str, float] = {}
+    n = 0
+    was = model.training
+    model.eval()
+    with torch.random.fork_rng(devices=[model.device] if model.device.type == 'cuda' else []):
+        torch.manual_seed(seed)
+        for i, batch in enumerate(loader):
+            if i >= batches:
+                break
+            _, logs = model.loss(batch)
+            for k, v in logs.items():
+                sums[k] = sums.get(k, 0.0) + v
+            n += 1
+    model.train(was)
+    return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    world = int(os.environ.get('WORLD_SIZE', '1'))
+    rank = int(os.environ.get('RANK', '0'))
+    local_rank = int(os.environ.get('LOCAL_RANK', '0'))
+    if args.device == 'auto':
+        dev_type = 'cuda' if torch.cuda.is_available() else 'cpu'
+    else:
+        dev_type = args.device
+    if world > 1:
+        dist.init_process_group('nccl' if dev_type == 'cuda' else 'gloo')
+    device = torch.device(f'cuda:{local_rank}' if dev_type == 'cuda' else 'cpu')
+    if dev_type == 'cuda':
+        torch.cuda.set_device(device)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    is_main = rank == 0
+    out = Path(args.out)
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+
+    def say(msg: str) -> None:
+        if is_main:
+            print(f'train_world_model: {msg}', flush=True)
+
+    cfg = getattr(C, args.preset)()
+    cache_dir = args.cache_dir or 'auto'
+    if world > 1 and not is_main:
+        dist.barrier()  # rank 0 fills the cache first
+    train, val, info = split_dataset(args, cfg, cache_dir)
+    if world > 1 and is_main:
+        dist.barrier()
+    say(f"data: {info['bags']} bags ({len(info['skipped_bags'])} skipped), {info['episodes']} episodes, "
+        f"{info['train_clips']} train / {info['val_clips']} held-out clips"
+        + (' (held-out = train: only one episode)' if info['val_is_train'] else ''))
+    if len(train) == 0:
+        raise SystemExit('train_world_model: no training clips')
+
+    torch.manual_seed(args.seed)  # same init on every rank (DDP also broadcasts rank 0's)
+    model = DiffDreamer(cfg).to(device)
+    n_params = sum(p.numel() for p in model.parameters())
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    step, epoch = 0, 0
+    state_path, model_path = out / 'train_state.pt', out / 'model.pt'
+    if args.resume:
+        if not state_path.exists():
+            raise SystemExit(f'train_world_model: --resume but {state_path} does not exist')
+        st = torch.load(state_path, map_location=device, weights_only=False)
+        model.load_state_dict(st['model'])
+        opt.load_state_dict(st['optimizer'])
+        step, epoch = int(st['step']), int(st['epoch'])
+        set_rng_state(st['rng'][rank] if isinstance(st['rng'], list) and rank < len(st['rng']) else st['rng'][0])
+        say(f'resumed from {state_path} at step {step}')
+    else:
+        if args.reward_bias_init:
+            r_mean = float(np.mean([train.steps[b].rewards[t:t + cfg.horizon] for b, t in train.index]))
+            last = [m for m in model.reward_head.mlp.modules() if isinstance(m, nn.Linear)][-1]
+            with torch.no_grad():
+                last.bias.fill_(r_mean)
+            say(f'reward head bias initialised to the mean training reward {r_mean:.3f}')
+        torch.manual_seed(args.seed + 1000 * rank)  # different noise per rank
+    net: nn.Module = LossModule(model)
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if dev_type == 'cuda' else None)
+
+    sampler = DistributedSampler(train, num_replicas=world, rank=rank, shuffle=True, seed=args.seed,
+                                 drop_last=True) if world > 1 else None
+    gen = torch.Generator().manual_seed(args.seed)
+    loader = DataLoader(train, batch_size=args.batch_size, shuffle=sampler is None, sampler=sampler,
+                        drop_last=len(train) >= args.batch_size * world, num_workers=args.workers, generator=gen,
+                        persistent_workers=args.workers > 0)
+    val_loader = DataLoader(val, batch_size=args.batch_size, shuffle=False)
+
+    if is_main:
+        (out / 'args.json').write_text(json.dumps(dataclasses.asdict(args), indent=1))
+        (out / 'data.json').write_text(json.dumps(info, indent=1))
+    say(f'preset {args.preset}: {n_params / 1e6:.2f} M parameters, device {device}, world size {world}, '
+        f'batch {args.batch_size} x {world}')
+
+    tb = None
+    if is_main:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            tb = SummaryWriter(str(out / 'tb'))
+        except Exception:
+            tb = None
+    csv_path = out / 'log.csv'
+    csv_file = writer = None
+    fields = ['step', 'epoch', 'time_s', 'lr', 'clips_per_s', 'data_s', 'step_s', 'loss', 'diffusion', 'dynamics',
+              'structure', 'reward', 'sigma', 'grad_norm', 'val_loss', 'val_diffusion', 'val_dynamics',
+              'val_structure', 'val_reward']
+    if is_main:
+        new = not (args.resume and csv_path.exists())
+        csv_file = open(csv_path, 'w' if new else 'a', newline='')
+        writer = csv.DictWriter(csv_file, fieldnames=fields, extrasaction='ignore')
+        if new:
+            writer.writeheader()
+
+    def save_state() -> None:
+        rngs = [None] * world
+        if world > 1:
+            dist.all_gather_object(rngs, rng_state())
+        else:
+            rngs = [rng_state()]
+        if is_main:
+            atomic_torch_save({'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
+                               'epoch': epoch, 'rng': rngs, 'args': dataclasses.asdict(args),
+                               'config': cfg.to_dict()}, state_path)
+            model.save(model_path, extra={'step': step, 'preset': args.preset})
+
+    t_start = time.monotonic()
+    start_step = step
+    window_clips, window_t0, window_data = 0, time.monotonic(), 0.0
+    stop = False
+    model.train()
+    while not stop:
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        t_data = time.monotonic()
+        for batch in loader:
+            data_s = time.monotonic() - t_data
+            t_step = time.monotonic()
+            lr = args.lr * min(1.0, (step + 1) / max(1, args.warmup_steps))
+            for g in opt.param_groups:
+                g['lr'] = lr
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            loss, logs = net(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip if args.grad_clip > 0 else float('inf'))
+            opt.step()
+            step += 1
+            step_s = time.monotonic() - t_step
+            window_clips += batch['frames'].shape[0] * world
+            window_data += data_s
+            elapsed = time.monotonic() - t_start
+            done = step >= args.steps or (args.max_minutes > 0 and elapsed >= args.max_minutes * 60)
+            if world > 1:  # every rank stops together (the wall-clock test may differ by rank)
+                flag = torch.tensor([float(done)], device=device)
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                done = bool(flag.item())
+            row = None
+            if step % args.log_every == 0 or done or step == start_step + 1:
+                dt = time.monotonic() - window_t0
+                cps = window_clips / max(dt, 1e-9)
+                rate = (step - start_step) / max(elapsed, 1e-9)
+                left = [args.steps - step]
+                if args.max_minutes > 0:
+                    left.append((args.max_minutes * 60 - elapsed) * rate)
+                eta = max(0.0, min(left)) / max(rate, 1e-9)
+                row = {'step': step, 'epoch': epoch, 'time_s': round(elapsed, 2), 'lr': lr, 'clips_per_s': round(cps, 2),
+                       'data_s': round(data_s, 4), 'step_s': round(step_s, 4), 'grad_norm': float(gn), **logs}
+                say(f"step {step} loss {logs['loss']:.4f} (diff {logs['diffusion']:.4f} dyn {logs['dynamics']:.4f} "
+                    f"struct {logs['structure']:.4f} rew {logs['reward']:.3f}) {cps:.1f} clips/s "
+                    f"(data {window_data / max(dt, 1e-9) * 100:.0f}%) ETA {eta / 60:.1f} min")
+                window_clips, window_t0, window_data = 0, time.monotonic(), 0.0
+            if is_main and (step % args.eval_every == 0 or done):
+                v = validate(model, val_loader, args.val_batches, args.seed)
+                row = row or {'step': step, 'epoch': epoch, 'time_s': round(elapsed, 2), 'lr': lr}
+                row.update({f'val_{k}': x for k, x in v.items() if f'val_{k}' in fields})
+                sample_picture(model, val, args.samples, out / 'samples' / f'step_{step:06d}.png', seed=args.seed)
+                say(f"step {step} held-out loss {v.get('loss', float('nan')):.4f}; sample samples/step_{step:06d}.png")
+            if is_main and row is not None:
+                writer.writerow(row)
+                csv_file.flush()
+                if tb is not None:
+                    for k, x in row.items():
+                        if k not in ('step', 'epoch') and isinstance(x, (int, float)) and math.isfinite(x):
+                            tb.add_scalar(k, x, step)
+            if step % args.ckpt_every == 0 or done:
+                save_state()
+            if done:
+                stop = True
+                break
+            t_data = time.monotonic()
+        else:
+            epoch += 1
+    say(f'done at step {step} ({(time.monotonic() - t_start) / 60:.1f} min); checkpoint {model_path}')
+    digest = parameter_digest(model)
+    digests = [None] * world
+    if world > 1:
+        dist.all_gather_object(digests, digest)
+    else:
+        digests = [digest]
+    if is_main:
+        (out / 'ranks.json').write_text(json.dumps({'step': step, 'parameter_sha1': digests}, indent=1))
+        if world > 1:
+            say('parameters identical on all ranks' if len(set(digests)) == 1 else
+                f'WARNING: parameters differ between ranks: {digests}')
+    if is_main:
+        csv_file.close()
+        try:
+            plot_log(csv_path, out / 'loss_curves.png')
+        except Exception as exc:  # matplotlib missing or an empty log: the CSV is the record
+            say(f'no loss_curves.png ({type(exc).__name__}: {exc})')
+        if tb is not None:
+            tb.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

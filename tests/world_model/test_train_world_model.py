@@ -1,0 +1,77 @@
+"""train_world_model on a recorded bag: outputs, --resume, and a 2-process torchrun (gloo) run."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from i2d_world_model import train_world_model as T
+from i2d_world_model.world_model import DiffDreamer
+
+from .test_dataset import record_bag
+
+
+@pytest.fixture(scope='module')
+def bags(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('wm_train')
+    record_bag(tmp, episodes=2)
+    return tmp / 'bags'
+
+
+def common(bags: Path, out: Path, steps: int) -> list[str]:
+    return ['--bags', str(bags), '--preset', 'tiny', '--out', str(out), '--steps', str(steps), '--batch-size', '2',
+            '--log-every', '1', '--eval-every', '3', '--ckpt-every', '3', '--val-batches', '1', '--device', 'cpu']
+
+
+def rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_three_steps_write_csv_sample_checkpoint_and_resume(bags, tmp_path, capsys):
+    out = tmp_path / 'run'
+    assert T.main(common(bags, out, 3)) == 0
+    log = rows(out / 'log.csv')
+    assert [int(r['step']) for r in log] == [1, 2, 3]
+    for col in ('loss', 'diffusion', 'dynamics', 'structure', 'reward', 'clips_per_s'):
+        assert all(r[col] != '' for r in log), col
+    assert log[-1]['val_loss'] != ''
+    assert (out / 'samples' / 'step_000003.png').stat().st_size > 0
+    state = torch.load(out / 'train_state.pt', weights_only=False)
+    assert state['step'] == 3 and 'optimizer' in state and 'rng' in state
+    model = DiffDreamer.load(out / 'model.pt')
+    assert model.checkpoint_extra['step'] == 3
+    text = capsys.readouterr().out
+    assert 'clips/s' in text and 'ETA' in text
+    assert not list(out.glob('*.tmp'))
+
+    assert T.main(common(bags, out, 5) + ['--resume']) == 0
+    log = rows(out / 'log.csv')
+    assert [int(r['step']) for r in log] == [1, 2, 3, 4, 5]
+    assert torch.load(out / 'train_state.pt', weights_only=False)['step'] == 5
+    assert 'resumed from' in capsys.readouterr().out
+
+
+def test_resume_without_state_fails(bags, tmp_path):
+    with pytest.raises(SystemExit):
+        T.main(common(bags, tmp_path / 'none', 1) + ['--resume'])
+
+
+def test_torchrun_two_processes_keep_identical_parameters(bags, tmp_path):
+    out = tmp_path / 'ddp'
+    cmd = [sys.executable, '-m', 'torch.distributed.run', '--standalone', '--nproc_per_node', '2',
+           '-m', 'i2d_world_model.train_world_model', *common(bags, out, 3), '--threads', '1']
+    env = dict(os.environ, OMP_NUM_THREADS='1')
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ranks = json.loads((out / 'ranks.json').read_text())
+    assert ranks['step'] == 3 and len(ranks['parameter_sha1']) == 2
+    assert len(set(ranks['parameter_sha1'])) == 1
+    assert 'world size 2' in proc.stdout
+    assert [int(r['step']) for r in rows(out / 'log.csv')] == [1, 2, 3]  # rank 0 alone writes
