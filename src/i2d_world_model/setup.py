@@ -18,7 +18,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-
+            'diffdreamer = i2d_world_model.diffdreamer_node:main',
         ],
     },
 )

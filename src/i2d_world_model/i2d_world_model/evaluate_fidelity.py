@@ -1,0 +1,310 @@
+"""Fidelity of imagined futures on held-out clips: DiffDreamer vs the one-step autoregressive baseline.
+
+    python -m i2d_world_model.evaluate_fidelity --checkpoint WM.pt --baseline AR.pt \\
+        --bags held_out/ --out docs/img/world_model/
+    python -m i2d_world_model.evaluate_fidelity --checkpoint WM.pt --baseline AR.pt --clips clips.npz --out OUT
+
+Data: `--bags` (a folder of rosbags, read with `dataset.BagClipDataset` at the model's P, H and
+frame size) or `--clips` (an .npz with frames (N, P+1+H, h, w, 3) uint8, trajectory (N, H, 2),
+rewards (N, H)). Either model is optional (at least one).
+
+Per model and horizon step k = 1..H (imagined from the recorded context with the recorded
+trajectory, seeded):
+- PSNR (dB, data range 255, per image then averaged; identical images give inf) and SSIM
+  (Gaussian window 11, sigma 1.5, K1 = 0.01, K2 = 0.03, per RGB channel, 'valid' filtering;
+  written here, no scikit-image), against the recorded future frame;
+- reward-prediction error |r_hat_k - r_k| (mean) against the recorded rewards.
+Controllability: the same context imagined with a constant-left and a constant-right trajectory
+(every step the extreme Delta Y bin, +0.45 m / -0.45 m) must give futures whose image content
+moves the right way: driving left moves the scene RIGHT in the image. `horizontal_shift` finds the
+horizontal displacement (pixels) of the lower image half (road, lane markings) of the left future
+relative to the right future by normalised cross-correlation over integer shifts; positive = the
+left future's content lies to the right = correct. Reported per step: mean shift and the
+fraction of clips with the correct sign (and with the wrong one; shift 0 counts as neither).
+No feature-space distance is computed (FID/FVD need hub weights; NOTES.md section 6).
+
+Outputs in --out: `fidelity.csv` (model, step, psnr_db, ssim, reward_abs_err, n_clips),
+`controllability.csv` (model, step, mean_shift_px, frac_correct, frac_wrong, n_clips),
+`case_<i>.png` (rows: context | ground truth; DiffDreamer and baseline with the recorded
+trajectory; DiffDreamer left and right), and the table on stdout.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+LEFT_DY = 5.0 / 11.0   # centre of the leftmost Delta Y bin of the paper's 11 bins over (-0.5, 0.5) m
+"""Delta Y per step of the controllability trajectories (metres, + = left)."""
+
+
+# ================================================================================== metrics
+def psnr(a: np.ndarray, b: np.ndarray, data_range: float = 255.0) -> float:
+    """PSNR in dB of two same-shape images (uint8 or float in [0, data_range]); inf if identical."""
+    a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a64.shape != b64.shape:
+        raise ValueError(f'psnr: shapes differ {a64.shape} vs {b64.shape}')
+    mse = float(np.mean((a64 - b64) ** 2))
+    return math.inf if mse == 0.0 else 10.0 * math.log10(data_range ** 2 / mse)
+
+
+def _gaussian_window(size: int, sigma: float) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    g = torch.exp(-(x ** 2) / (2 * sigma ** 2))
+    g = g / g.sum()
+    return g[:, None] * g[None, :]
+
+
+def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 255.0, win_size: int = 11, sigma: float = 1.5,
+         k1: float = 0.01, k2: float = 0.03) -> float:
+    """Mean SSIM (Wang et al. 2004) of two (h, w) or (h, w, C) images, per channel then averaged.
+
+    Gaussian window `win_size` x `win_size` (shrunk to the largest odd size that fits a smaller
+    image), 'valid' filtering, C1 = (k1 L)^2, C2 = (k2 L)^2, unbiased-free (population) moments."""
+    a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a64.shape != b64.shape:
+        raise ValueError(f'ssim: shapes differ {a64.shape} vs {b64.shape}')
+    if a64.ndim == 2:
+        a64, b64 = a64[..., None], b64[..., None]
+    h, w, c = a64.shape
+    size = min(win_size, h, w)
+    size -= (size + 1) % 2  # odd
+    win = _gaussian_window(size, sigma)[None, None].repeat(c, 1, 1, 1)
+    x = torch.from_numpy(a64).permute(2, 0, 1)[None]
+    y = torch.from_numpy(b64).permute(2, 0, 1)[None]
+
+    def filt(t):
+        return F.conv2d(t, win, groups=c)
+    mx, my = filt(x), filt(y)
+    sxx = filt(x * x) - mx * mx
+    syy = filt(y * y) - my * my
+    sxy = filt(x * y) - mx * my
+    c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
+    m = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return float(m.mean())
+
+
+def _lower_gray(img: np.ndarray) -> np.ndarray:
+    g = np.asarray(img, np.float64)
+    if g.ndim == 3:
+        g = g.mean(axis=2)
+    return g[g.shape[0] // 2:]
+
+
+def horizontal_shift(a: np.ndarray, b: np.ndarray, max_shift: int | None = None) -> int:
+    """Integer s maximising the normalised cross-correlation of a[:, x] with b[:, x - s] on the lower
+    image halves (grey): s > 0 means a's content lies s pixels to the RIGHT of b's.
+
+    Ties (e.g. flat images) resolve to the smallest |s|, so featureless images give 0."""
+    ga, gb = _lower_gray(a), _lower_gray(b)
+    w = ga.shape[1]
+    m = max(1, w // 4) if max_shift is None else int(max_shift)
+    best, best_s = -np.inf, 0
+    for s in sorted(range(-m, m + 1), key=abs):
+        if s >= 0:
+            pa, pb = ga[:, s:], gb[:, :w - s]
+        else:
+            pa, pb = ga[:, :w + s], gb[:, -s:]
+        pa, pb = pa - pa.mean(), pb - pb.mean()
+        den = math.sqrt(float((pa * pa).sum() * (pb * pb).sum()))
+        score = float((pa * pb).sum()) / den if den > 1e-12 else 0.0
+        if score > best + 1e-9:
+            best, best_s = score, s
+    return best_s
+
+
+def side_trajectories(horizon: int, dy: float = LEFT_DY, dx: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right): (H, 2) waypoints with a constant Delta Y of +dy / -dy per step."""
+    k = np.arange(1, horizon + 1, dtype=np.float32)
+    left = np.stack([k * dx, k * dy], axis=1).astype(np.float32)
+    right = left.copy()
+    right[:, 1] *= -1
+    return left, right
+
+
+# ===================================================================================== data
+def load_clips(cfg, bags: str | None = None, clips: str | None = None, max_clips: int = 32,
+               stride: int = 1) -> dict[str, np.ndarray]:
+    """frames (N, P+1+H, h, w, 3) uint8, trajectory (N, H, 2) float32, rewards (N, H) float32."""
+    if clips:
+        with np.load(clips) as z:
+            out = {k: np.asarray(z[k]) for k in ('frames', 'trajectory', 'rewards')}
+        out = {k: v[:max_clips] for k, v in out.items()}
+    elif bags:
+        from .dataset import BagClipDataset
+        ds = BagClipDataset(bags, past_frames=cfg.past_frames, horizon=cfg.horizon,
+                            size=(cfg.image_height, cfg.image_width), stride=stride)
+        if len(ds) == 0:
+            raise SystemExit(f'no clips in {bags} (skipped bags: {ds.skipped})')
+        idx = np.linspace(0, len(ds) - 1, min(max_clips, len(ds))).round().astype(int)
+        cs = [ds.clip(int(i)) for i in idx]
+        out = {k: np.stack([c[k] for c in cs]) for k in ('frames', 'trajectory', 'rewards')}
+    else:
+        raise SystemExit('give --bags FOLDER or --clips FILE.npz')
+    f, t, r = out['frames'], out['trajectory'].astype(np.float32), out['rewards'].astype(np.float32)
+    want = (cfg.clip_frames, cfg.image_height, cfg.image_width, 3)
+    if f.dtype != np.uint8 or f.ndim != 5 or tuple(f.shape[1:]) != want:
+        raise SystemExit(f'clips frames must be (N, {", ".join(map(str, want))}) uint8, got {f.shape} {f.dtype}')
+    if t.shape != (len(f), cfg.horizon, 2) or r.shape != (len(f), cfg.horizon):
+        raise SystemExit(f'clips trajectory/rewards must be (N, {cfg.horizon}, 2)/(N, {cfg.horizon}), '
+                         f'got {t.shape}/{r.shape}')
+    return {'frames': f, 'trajectory': t, 'rewards': r}
+
+
+# =============================================================================== evaluation
+def _imagine(model, ctx: np.ndarray, traj: np.ndarray, seed: int, batch: int) -> tuple[np.ndarray, np.ndarray]:
+    """ctx (N, P+1, h, w, 3), traj (N, H, 2) -> frames (N, H, h, w, 3) uint8, rewards (N, H)."""
+    fr, rw = [], []
+    for i in range(0, len(ctx), batch):
+        c = torch.from_numpy(np.ascontiguousarray(ctx[i:i + batch].transpose(0, 1, 4, 2, 3)))
+        out = model.imagine(c, torch.from_numpy(traj[i:i + batch]), seed=seed + i)
+        fr.append(out['frames'].permute(0, 1, 3, 4, 2).cpu().numpy())
+        rw.append(out['rewards'].cpu().numpy())
+    return np.concatenate(fr), np.concatenate(rw)
+
+
+def evaluate_model(model, data: dict[str, np.ndarray], seed: int = 0, batch: int = 4) -> dict:
+    """Per-step fidelity and controllability of one model; also returns the imagined frames."""
+    cfg = model.config
+    n_ctx, hz = cfg.context_frames, cfg.horizon
+    ctx, future = data['frames'][:, :n_ctx], data['frames'][:, n_ctx:]
+    frames, rewards = _imagine(model, ctx, data['trajectory'], seed, batch)
+    n = len(ctx)
+    psnrs = np.array([[psnr(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)])
+    ssims = np.array([[ssim(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)])
+    rerr = np.abs(rewards - data['rewards'])
+    left, right = side_trajectories(hz)
+    fl, _ = _imagine(model, ctx, np.repeat(left[None], n, 0), seed, batch)
+    fr, _ = _imagine(model, ctx, np.repeat(right[None], n, 0), seed, batch)
+    shifts = np.array([[horizontal_shift(fl[i, k], fr[i, k]) for k in range(hz)] for i in range(n)])
+    return {'psnr': psnrs, 'ssim': ssims, 'reward_err': rerr, 'shift': shifts,
+            'frames': frames, 'left': fl, 'right': fr}
+
+
+def summary_rows(name: str, res: dict) -> tuple[list[dict], list[dict]]:
+    fid, ctl = [], []
+    n, hz = res['psnr'].shape
+    for k in range(hz):
+        fid.append({'model': name, 'step': k + 1, 'psnr_db': float(np.mean(res['psnr'][:, k])),  # inf if any identical
+                    'ssim': float(res['ssim'][:, k].mean()), 'reward_abs_err': float(res['reward_err'][:, k].mean()),
+                    'n_clips': n})
+        s = res['shift'][:, k]
+        ctl.append({'model': name, 'step': k + 1, 'mean_shift_px': float(s.mean()),
+                    'frac_correct': float((s > 0).mean()), 'frac_wrong': float((s < 0).mean()), 'n_clips': n})
+    return fid, ctl
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(path.suffix + '.tmp')
+    with open(tmp, 'w', newline='') as f:
+        wr = csv.DictWriter(f, fieldnames=list(rows[0]))
+        wr.writeheader()
+        for r in rows:
+            wr.writerow({k: (f'{v:.4f}' if isinstance(v, float) else v) for k, v in r.items()})
+    os.replace(tmp, path)
+
+
+def case_picture(context: np.ndarray, truth: np.ndarray, rows: list[tuple[str, np.ndarray]], scale: int = 2) -> np.ndarray:
+    """One RGB picture: row 0 = context frames | ground-truth future; each further row = a label
+    column, blanks under the context, then that row's H imagined frames."""
+    import cv2
+
+    n_ctx, (h, w) = len(context), context.shape[1:3]
+    gap, label_w = 2, 96
+    cols = n_ctx + len(truth)
+    width = label_w + cols * (w * scale + gap) + gap  # one extra gap between context and future
+    all_rows = [('context | truth', np.concatenate([context, truth]))] + [
+        (lbl, np.concatenate([np.full_like(context, 255), fr])) for lbl, fr in rows]
+    row_h = h * scale + gap
+    out = np.full((len(all_rows) * row_h + gap, width, 3), 255, np.uint8)
+    for r, (lbl, frames) in enumerate(all_rows):
+        y0 = gap + r * row_h
+        cv2.putText(out, lbl, (2, y0 + row_h // 2 + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
+        for c, f in enumerate(frames):
+            if r > 0 and c < n_ctx:
+                continue
+            x0 = label_w + c * (w * scale + gap) + (gap if c >= n_ctx else 0)
+            out[y0:y0 + h * scale, x0:x0 + w * scale] = np.kron(f, np.ones((scale, scale, 1), np.uint8))
+    return out
+
+
+def save_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+    tmp = str(path) + '.tmp.png'
+    cv2.imwrite(tmp, rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    os.replace(tmp, path)
+
+
+def format_table(fid: list[dict], ctl: list[dict]) -> str:
+    lines = [f'{"model":<15}{"step":>5}{"PSNR dB":>9}{"SSIM":>8}{"|dr|":>8}{"shift px":>10}{"ok":>6}{"wrong":>7}']
+    for a, b in zip(fid, ctl):
+        lines.append(f'{a["model"]:<15}{a["step"]:>5}{a["psnr_db"]:>9.2f}{a["ssim"]:>8.3f}{a["reward_abs_err"]:>8.3f}'
+                     f'{b["mean_shift_px"]:>10.2f}{b["frac_correct"]:>6.2f}{b["frac_wrong"]:>7.2f}')
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--checkpoint', help='DiffDreamer checkpoint')
+    ap.add_argument('--baseline', help='autoregressive baseline checkpoint')
+    ap.add_argument('--bags', help='folder of held-out rosbags (dataset.BagClipDataset)')
+    ap.add_argument('--clips', help='.npz with frames (N, P+1+H, h, w, 3) uint8, trajectory (N, H, 2), rewards (N, H)')
+    ap.add_argument('--out', required=True, help='output folder (CSV + PNGs)')
+    ap.add_argument('--max-clips', type=int, default=32)
+    ap.add_argument('--stride', type=int, default=5, help='policy steps between clip starts (bags)')
+    ap.add_argument('--pictures', type=int, default=4, help='case pictures to save')
+    ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--batch', type=int, default=4)
+    ap.add_argument('--threads', type=int, default=0, help='torch threads (0 = default)')
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from .autoregressive import AutoregressiveWorldModel
+    from .world_model import DiffDreamer
+
+    models = []
+    if args.checkpoint:
+        models.append(('diffdreamer', DiffDreamer.load(args.checkpoint).eval()))
+    if args.baseline:
+        models.append(('autoregressive', AutoregressiveWorldModel.load(args.baseline).eval()))
+    if not models:
+        ap.error('give --checkpoint and/or --baseline')
+    cfg = models[0][1].config
+    for name, m in models[1:]:
+        mc = m.config
+        if (mc.context_frames, mc.horizon, mc.frame_shape) != (cfg.context_frames, cfg.horizon, cfg.frame_shape):
+            ap.error(f'{name} has P+1/H/frame shape {mc.context_frames}/{mc.horizon}/{mc.frame_shape}, '
+                     f'the first model {cfg.context_frames}/{cfg.horizon}/{cfg.frame_shape}')
+    data = load_clips(cfg, args.bags, args.clips, args.max_clips, args.stride)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, fid, ctl = {}, [], []
+    for name, m in models:
+        results[name] = evaluate_model(m, data, args.seed, args.batch)
+        a, b = summary_rows(name, results[name])
+        fid += a
+        ctl += b
+    _write_csv(out / 'fidelity.csv', fid)
+    _write_csv(out / 'controllability.csv', ctl)
+    n_ctx = cfg.context_frames
+    for i in range(min(args.pictures, len(data['frames']))):
+        rows = [(f'{n} (recorded)', r['frames'][i]) for n, r in results.items()]
+        first = next(iter(results))
+        rows += [(f'{first} left', results[first]['left'][i]), (f'{first} right', results[first]['right'][i])]
+        save_png(out / f'case_{i}.png', case_picture(data['frames'][i, :n_ctx], data['frames'][i, n_ctx:], rows))
+    print(f'{len(data["frames"])} held-out clips, P+1 = {n_ctx}, H = {cfg.horizon}, '
+          f'{cfg.image_width}x{cfg.image_height}; shift = left future vs right future (+ = correct)')
+    print(format_table(fid, ctl))
+    print(f'wrote {out / "fidelity.csv"}, {out / "controllability.csv"}, case_*.png')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

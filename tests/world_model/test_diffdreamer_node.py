@@ -1,0 +1,181 @@
+"""diffdreamer in-process: world_model/imagine answers good requests, rejects malformed ones clearly."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from i2d_common.image import image_to_numpy, numpy_to_image
+from i2d_interfaces.srv import ImagineFutures
+from i2d_world_model import config as C
+
+CFG = C.tiny()
+H, W = CFG.image_height, CFG.image_width
+
+
+def _params(**kw):
+    return [Parameter(k, value=v) for k, v in kw.items()]
+
+
+@pytest.fixture
+def rig(ros_context):
+    from i2d_world_model.diffdreamer_node import SERVICE, DiffDreamerNode
+
+    node = DiffDreamerNode(context=ros_context, parameter_overrides=_params(
+        allow_random_init=True, preset='tiny', device='cpu', warmup=1))
+    peer = Node('imagine_client', context=ros_context)
+    client = peer.create_client(ImagineFutures, SERVICE)
+    ex = MultiThreadedExecutor(num_threads=2, context=ros_context)
+    ex.add_node(node)
+    ex.add_node(peer)
+    assert client.wait_for_service(timeout_sec=20)
+    yield ex, client
+    ex.shutdown()
+    node.destroy_node()
+    peer.destroy_node()
+
+
+def _context(n=CFG.context_frames, seed=0, size=(H, W)):
+    rng = np.random.default_rng(seed)
+    return [numpy_to_image(rng.integers(0, 256, (*size, 3), dtype=np.uint8), 'rgb8') for _ in range(n)]
+
+
+def _path(n=CFG.horizon, dy=0.1, frame='base_link'):
+    p = Path()
+    p.header.frame_id = frame
+    for i in range(n):
+        ps = PoseStamped()
+        ps.header.frame_id = frame
+        ps.pose.position.x = float(i + 1)
+        ps.pose.position.y = dy * (i + 1)
+        ps.pose.orientation.w = 1.0
+        p.poses.append(ps)
+    return p
+
+
+def _request(context=None, path=None, seed=3):
+    req = ImagineFutures.Request()
+    req.context = _context() if context is None else context
+    req.trajectory = _path() if path is None else path
+    req.seed = seed
+    return req
+
+
+def _call(rig, req, timeout=30.0):
+    ex, client = rig
+    fut = client.call_async(req)
+    rclpy.spin_until_future_complete(_peer(ex), fut, executor=ex, timeout_sec=timeout)
+    assert fut.done(), 'no response'
+    return fut.result()
+
+
+def _peer(ex):
+    return [n for n in ex.get_nodes() if n.get_name() == 'imagine_client'][0]
+
+
+def _frames(resp):
+    return np.stack([image_to_numpy(m, 'rgb8', (H, W)) for m in resp.frames])
+
+
+def test_good_request_and_seeding(rig):
+    r1 = _call(rig, _request(seed=3))
+    assert r1.success, r1.message
+    assert len(r1.frames) == CFG.horizon and len(r1.rewards) == CFG.horizon
+    assert all(m.encoding == 'rgb8' and (m.height, m.width) == (H, W) for m in r1.frames)
+    assert all(math.isfinite(r) for r in r1.rewards)
+    r2 = _call(rig, _request(seed=3))
+    assert np.array_equal(_frames(r1), _frames(r2))
+    assert list(r1.rewards) == list(r2.rewards)
+    r3 = _call(rig, _request(seed=4))
+    assert not np.array_equal(_frames(r1), _frames(r3))
+
+
+def _truncated():
+    ctx = _context()
+    ctx[2].data = bytes(ctx[2].data)[:-5]
+    return ctx
+
+
+def _mixed_enc():
+    ctx = _context()
+    ctx[1] = numpy_to_image(np.zeros((H, W), np.uint8), 'mono8')
+    return ctx
+
+
+def _nan_path():
+    p = _path()
+    p.poses[4].pose.position.y = float('nan')
+    return p
+
+
+MALFORMED = {
+    'too few frames': (lambda: _request(context=_context(n=CFG.context_frames - 1)), 'frames'),
+    'too many frames': (lambda: _request(context=_context(n=CFG.context_frames + 2)), 'frames'),
+    'mixed sizes': (lambda: _request(context=_context()[:-1] + _context(n=1, size=(H * 2, W))), 'mixed sizes'),
+    'mixed encodings': (lambda: _request(context=_mixed_enc()), 'mixed encodings'),
+    'bgr-free wrong encoding': (lambda: _request(context=[numpy_to_image(np.zeros((H, W), np.uint8), 'mono8')]
+                                                 * CFG.context_frames), 'rgb8'),
+    'wrong size': (lambda: _request(context=_context(size=(H * 2, W * 2))), f'imagines {W}x{H}'),
+    'truncated data': (lambda: _request(context=_truncated()), 'bytes'),
+    'short trajectory': (lambda: _request(path=_path(n=CFG.horizon - 2)), 'poses'),
+    'empty trajectory': (lambda: _request(path=_path(n=0)), 'empty'),
+    'NaN in trajectory': (lambda: _request(path=_nan_path()), 'NaN'),
+    'wrong frame_id': (lambda: _request(path=_path(frame='map')), 'frame_id'),
+}
+
+
+def test_each_malformed_request_is_rejected_and_service_keeps_serving(rig):
+    for name, (make, needle) in MALFORMED.items():
+        resp = _call(rig, make())
+        assert not resp.success, name
+        assert needle in resp.message, f'{name}: {resp.message!r}'
+        assert len(resp.frames) == 0 and len(resp.rewards) == 0, name
+    good = _call(rig, _request())
+    assert good.success, good.message
+    assert len(good.frames) == CFG.horizon
+
+
+def test_missing_checkpoint_fails_at_start(ros_context, tmp_path):
+    from i2d_world_model.diffdreamer_node import DiffDreamerNode, WorldModelSetupError
+
+    with pytest.raises(WorldModelSetupError, match='no world-model checkpoint'):
+        DiffDreamerNode(context=ros_context, parameter_overrides=_params(device='cpu'))
+    missing = str(tmp_path / 'nope.pt')
+    with pytest.raises(WorldModelSetupError, match='not found'):
+        DiffDreamerNode(context=ros_context, parameter_overrides=_params(checkpoint=missing, device='cpu'))
+
+
+def test_loads_a_checkpoint(ros_context, tmp_path):
+    from i2d_world_model.diffdreamer_node import DiffDreamerNode
+    from i2d_world_model.world_model import DiffDreamer
+
+    path = tmp_path / 'wm.pt'
+    DiffDreamer(C.tiny()).save(path)
+    node = DiffDreamerNode(context=ros_context, parameter_overrides=_params(checkpoint=str(path), device='cpu',
+                                                                           warmup=0, sampler_steps=2))
+    try:
+        assert node.server.model.config.image_height == H
+        assert node.server.n_steps == 2
+    finally:
+        node.destroy_node()
+
+
+def test_runtime_failure_is_answered_not_fatal(rig, monkeypatch):
+    ex, _ = rig
+    node = [n for n in ex.get_nodes() if n.get_name() == 'diffdreamer'][0]
+    real = node.server.imagine_arrays
+
+    def broken(*a, **k):
+        raise RuntimeError('out of memory (simulated)')
+    monkeypatch.setattr(node.server, 'imagine_arrays', broken)
+    resp = _call(rig, _request())
+    assert not resp.success and 'internal error' in resp.message and 'simulated' in resp.message
+    monkeypatch.setattr(node.server, 'imagine_arrays', real)
+    assert _call(rig, _request()).success
