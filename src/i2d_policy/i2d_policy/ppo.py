@@ -21,11 +21,19 @@ Who does what: the caller collects a :class:`RolloutBatch` (states, chains and l
 ``sampler.sample(..., return_chain=True)``, rewards, dones, next-state values) in the simulator or
 in the world model; :func:`ppo_update` runs the epochs of minibatch updates over
 (env step, denoising step) pairs and returns its logs.
+
+Data-parallel training: every rank collects its own batch and calls :func:`ppo_update` with an
+``all_reduce`` that averages a tensor over the ranks in place (e.g. ``dist.all_reduce`` then a
+division by the world size). It is applied to each optimizer's flattened gradients before
+clipping and stepping, and to the epoch's mean KL for ``target_kl``, so every rank takes the same
+steps and the parameters stay identical; every rank must run the same number of minibatches (the
+same batch size).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Callable
 
 import torch
 from torch import nn
@@ -236,12 +244,15 @@ def _explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
 
 def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg: PPOConfig,
                optimizers: dict[str, torch.optim.Optimizer] | torch.optim.Optimizer,
-               generator: torch.Generator | None = None) -> dict[str, float]:
+               generator: torch.Generator | None = None,
+               all_reduce: Callable[[torch.Tensor], object] | None = None) -> dict[str, float]:
     """Run the PPO epochs on one rollout; returns the logs (means over minibatches unless named first_*).
 
     ``actor`` needs ``unet`` (eps network), ``value`` (V: (N, state_dim) -> (N,)) and, for
     train_encoder, ``encoder``. ``optimizers``: from :func:`make_optimizers` (or one optimizer
     over everything). Minibatches are drawn from all (env step, fine-tuned denoising step) pairs.
+    ``all_reduce``: averages a tensor in place over data-parallel ranks (module docstring); None
+    for a single process.
     """
     opts = list(optimizers.values()) if isinstance(optimizers, dict) else [optimizers]
     device = next(actor.parameters()).device
@@ -320,6 +331,13 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
             grad_norms = []
             for opt in opts:
                 params = [p for g in opt.param_groups for p in g['params'] if p.grad is not None]
+                if all_reduce is not None and params:
+                    flat = torch.cat([p.grad.reshape(-1) for p in params])
+                    all_reduce(flat)
+                    offset = 0
+                    for p in params:
+                        p.grad.copy_(flat[offset:offset + p.numel()].view_as(p.grad))
+                        offset += p.numel()
                 if cfg.max_grad_norm > 0 and params:
                     grad_norms.append(float(nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)))
                 opt.step()
@@ -341,7 +359,10 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
             epoch_kl += approx_kl
             epoch_count += 1
         epochs_run = epoch + 1
-        if cfg.target_kl > 0 and epoch_kl / max(1, epoch_count) > cfg.target_kl:
+        mean_kl = torch.tensor([epoch_kl / max(1, epoch_count)], dtype=torch.float64, device=device)
+        if all_reduce is not None and cfg.target_kl > 0:
+            all_reduce(mean_kl)  # every rank must stop after the same epoch
+        if cfg.target_kl > 0 and float(mean_kl) > cfg.target_kl:
             break
 
     logs = {key: value / max(1, counts) for key, value in sums.items()}

@@ -1,0 +1,142 @@
+"""The DPA training command: logs, checkpoints, exact resume, data-parallel ranks, the PPO hook."""
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from i2d_policy.dpa import DiffusionPolicyActor
+from i2d_policy.ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update
+from i2d_policy.train_dpa import (CKPT_NAME, CSV_NAME, PNG_NAME, TIMING_FIELDS, TrainConfig, evaluate, main,
+                                  parameter_digest, resolve_config)
+
+from .conftest import tiny_dpa_config
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def tiny_args(out_dir, *extra):
+    return ['--preset', 'tiny', '--run.out_dir', str(out_dir), *map(str, extra)]
+
+
+def rows(out_dir):
+    with open(Path(out_dir) / CSV_NAME, newline='') as f:
+        return [{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in csv.DictReader(f)]
+
+
+def digest(out_dir):
+    return parameter_digest(DiffusionPolicyActor.from_checkpoint(Path(out_dir) / CKPT_NAME))
+
+
+def test_command_line_overrides_the_preset(capsys):
+    cfg, print_only = resolve_config(['--preset', 'demo', '--run.seed', '3', '--ppo.ft_steps', '4',
+                                      '--env.scenarios', 'test_straight', 'test_traffic',
+                                      '--encoder.pretrain', 'false', '--env.sim.camera.fx', 'none'])
+    assert not print_only and cfg.run.seed == 3 and cfg.ppo.ft_steps == 4 and cfg.n_ft_steps == 4
+    assert cfg.env.scenarios == ('test_straight', 'test_traffic') and cfg.encoder.pretrain is False
+    assert cfg.actor.diffusion.n_steps == 10 and cfg.actor.encoder.image_size == (32, 32)
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    default, _ = resolve_config([])
+    assert default.actor.encoder.d_model == 512 and default.actor.diffusion.n_steps == 50  # the paper's sizes
+    with pytest.raises(SystemExit):
+        resolve_config(['--preset', 'demo', '--ppo.ft_steps', '11'])  # K' > K
+    capsys.readouterr()
+    main(['--preset', 'tiny', '--print-config'])
+    assert json.loads(capsys.readouterr().out)['run']['n_envs'] == 2
+
+
+def test_two_iterations_write_csv_png_and_a_loadable_checkpoint(tmp_path):
+    out = tmp_path / 'run'
+    main(tiny_args(out, '--run.eval_episodes', 2))
+    log = rows(out)
+    assert [int(r['iteration']) for r in log] == [1, 2] and int(log[-1]['env_steps']) == 16
+    assert float(log[-1]['step_reward_mean']) > 0 and log[-1]['approx_kl'] != ''
+    assert (out / PNG_NAME).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    payload = torch.load(out / CKPT_NAME, weights_only=True)   # plain data only
+    extra = payload['extra']
+    assert extra['iteration'] == 2 and set(extra['optimizers']) == {'policy', 'value'}
+    assert isinstance(extra['ranks'][0]['rng']['rollout'], torch.Tensor)
+    ev = json.loads((out / 'eval.json').read_text())
+    assert ev['before_episodes'] == ev['after_episodes'] == 2
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith('.')) == []  # no temp files left
+
+
+def test_resume_continues_exactly(tmp_path):
+    straight, split = tmp_path / 'straight', tmp_path / 'split'
+    main(tiny_args(straight, '--run.iterations', 4))
+    main(tiny_args(split, '--run.iterations', 2))
+    main(['--run.out_dir', str(split), '--run.resume', 'auto', '--run.iterations', '4'])
+    assert rows(split) == rows(straight)
+    assert digest(split) == digest(straight)
+    payload = torch.load(split / CKPT_NAME, weights_only=True)
+    assert payload['extra']['iteration'] == 4
+
+
+def test_resume_refuses_a_corrupt_or_foreign_checkpoint(tmp_path, capsys):
+    bad = tmp_path / 'bad.pt'
+    bad.write_bytes(b'not a checkpoint at all')
+    with pytest.raises(SystemExit, match='cannot resume: .*not a readable DPA checkpoint'):
+        main(tiny_args(tmp_path / 'r', '--run.resume', bad))
+    with pytest.raises(SystemExit, match='cannot resume: .*no checkpoint'):
+        main(tiny_args(tmp_path / 'r', '--run.resume', tmp_path / 'missing.pt'))
+    plain = DiffusionPolicyActor(TrainConfig.tiny().actor).save(tmp_path / 'weights_only.pt')
+    with pytest.raises(SystemExit, match='without training state'):
+        main(tiny_args(tmp_path / 'r', '--run.resume', plain))
+    out = tmp_path / 'run'
+    main(tiny_args(out, '--run.iterations', 1))
+    with pytest.raises(SystemExit, match='ppo.lr_policy'):
+        main(tiny_args(out, '--run.resume', 'auto', '--ppo.lr_policy', '0.1'))
+
+
+def test_evaluate_is_deterministic_and_counts_episodes():
+    cfg = TrainConfig.tiny()
+    cfg.env.scenarios = ('test_straight',)
+    actor = DiffusionPolicyActor(cfg.actor)
+    a = evaluate(actor, cfg.env, episodes=3, seed=4, n_envs=2)
+    b = evaluate(actor, cfg.env, episodes=3, seed=4, n_envs=2)
+    assert len(a) == 3 and a == b
+    assert all(r.scenario == 'test_straight' for r in a)
+
+
+def test_ppo_all_reduce_hook_sees_the_gradients():
+    """ppo_update applies all_reduce to the gradients before stepping: zeroing them freezes the policy."""
+    actor = DiffusionPolicyActor(tiny_dpa_config(n_steps=3)).eval()
+    states = torch.randn(6, 32)
+    out = actor.predict_action(state=states, seed=0, eta=1.0, return_chain=True)
+    batch = RolloutBatch.from_predictions([out], torch.randn(1, 6), torch.zeros(1, 6), torch.zeros(1, 6), eta=1.0)
+    cfg = PPOConfig(n_epochs=2, minibatch_size=6, lr_policy=1e-2, lr_value=1e-2, target_kl=10.0)
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    calls = []
+
+    def zero(t):
+        calls.append(t.numel())
+        return t.zero_()
+
+    ppo_update(actor, actor.sampler, batch, cfg, make_optimizers(actor, cfg), all_reduce=zero)
+    assert calls and all(torch.equal(before[k], v) for k, v in actor.state_dict().items())
+    ppo_update(actor, actor.sampler, batch, cfg, make_optimizers(actor, cfg), all_reduce=lambda t: t)
+    assert not all(torch.equal(before[k], v) for k, v in actor.state_dict().items())
+
+
+@pytest.mark.skipif(shutil.which('torchrun') is None, reason='torchrun is not on PATH')
+def test_torchrun_two_ranks_keep_identical_parameters(tmp_path):
+    out = tmp_path / 'ddp'
+    env = dict(os.environ)
+    src = [str(p) for p in sorted((REPO / 'src').iterdir()) if (p / 'setup.py').exists()]
+    env['PYTHONPATH'] = os.pathsep.join(src + [env.get('PYTHONPATH', '')])
+    env['OMP_NUM_THREADS'] = '1'
+    cmd = ['torchrun', '--standalone', '--nproc_per_node', '2', '-m', 'i2d_policy.train_dpa',
+           *tiny_args(out, '--run.device', 'cpu')]
+    proc = subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ranks = json.loads((out / 'ranks.json').read_text())
+    assert ranks['world_size'] == 2 and len(ranks['digests']) == 2 and ranks['identical']
+    log = rows(out)
+    assert len(log) == 2 and int(log[-1]['env_steps']) == 2 * 2 * 2 * 4   # iterations x ranks x envs x steps
+    assert len(torch.load(out / CKPT_NAME, weights_only=True)['extra']['ranks']) == 2
+    assert digest(out) == ranks['digests'][0]
