@@ -245,14 +245,6 @@ class SimBridgeNode(Node):
     def _publish_tick(self, frame: np.ndarray, status: TickStatus) -> None:
         stamp = ns_to_stamp(self.sim_ns)
         self._last_step = status.step
-        self.pub_clock.publish(Clock(clock=stamp))
-        header = Header(stamp=stamp, frame_id='camera')
-        info = self._camera_info
-        info.header = header
-        self.pub_info.publish(info)
-        self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
-        self.pub_odom.publish(_odometry(self.env, stamp))
-        self.pub_traffic.publish(_traffic(self.env, stamp))
         ended = status.terminated or status.truncated
         self.ended = ended
         if not ended and self.mode == 'lockstep':
@@ -260,7 +252,17 @@ class SimBridgeNode(Node):
             self._need_plan = status.plan_due and self.wait_for_plan
             self._have_cmd = self._have_plan = False
             self._published_wall = time.monotonic()
+        # odom and status first: the follower (and planners) start on the tick while the bridge
+        # publishes the rest (each publish costs ~0.2-0.3 ms in rclpy; see docs/benchmarks/bridge.md).
+        self.pub_odom.publish(_odometry(self.env, stamp))
+        self.pub_traffic.publish(_traffic(self.env, stamp))
         self.pub_status.publish(_status_msg(status, stamp, self.episode, self.timeouts))
+        header = Header(stamp=stamp, frame_id='camera')
+        self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
+        info = self._camera_info
+        info.header = header
+        self.pub_info.publish(info)
+        self.pub_clock.publish(Clock(clock=stamp))
         if ended:
             self.get_logger().info(
                 f'episode {self.episode} ended ({status.end_reason}) at step {status.step}: '
