@@ -15,7 +15,10 @@ Advantages (:func:`compute_advantages`):
 The value is trained with the TD(0) loss of the paper, ``1/2 (r + gamma V'(s') - V(s))^2``, where
 ``V'`` is the value at collection time (``value_target='rollout'``: the batch's ``next_values``,
 i.e. a target network refreshed once per iteration) or the current value head, detached
-(``'current'``).
+(``'current'``). ``value_target='return'`` regresses V(s_t) on the advantage estimator's return
+instead (the discounted return-to-go for 'td0', the lambda-return for 'gae'), the usual PPO critic:
+TD(0) moves the target one step per iteration, which is slow when the episode's return is decided
+many steps later.
 
 Who does what: the caller collects a :class:`RolloutBatch` (states, chains and log-probs from
 ``sampler.sample(..., return_chain=True)``, rewards, dones, next-state values) in the simulator or
@@ -78,7 +81,7 @@ class PPOConfig:
     normalize_advantages: bool = True
     """Standardise the env-step advantages of the batch."""
     value_target: str = 'rollout'
-    """V' of the TD(0) target: 'rollout' (the batch's next_values) or 'current' (value head now, detached; needs next_states)."""
+    """Value target: TD(0) with V' = 'rollout' (the batch's next_values) or 'current' (value head now, detached; needs next_states), or 'return' (the advantage estimator's return)."""
     target_kl: float = 0.0
     """Stop the epochs early when an epoch's mean approx KL exceeds this; <= 0 disables."""
     train_encoder: bool = False
@@ -89,8 +92,8 @@ class PPOConfig:
             raise ValueError(f"clip_schedule must be 'constant' or 'exponential', got {self.clip_schedule!r}")
         if self.advantage not in ('td0', 'gae'):
             raise ValueError(f"advantage must be 'td0' or 'gae', got {self.advantage!r}")
-        if self.value_target not in ('rollout', 'current'):
-            raise ValueError(f"value_target must be 'rollout' or 'current', got {self.value_target!r}")
+        if self.value_target not in ('rollout', 'current', 'return'):
+            raise ValueError(f"value_target must be 'rollout', 'current' or 'return', got {self.value_target!r}")
         if self.minibatch_size < 1 or self.n_epochs < 1:
             raise ValueError('minibatch_size and n_epochs must be >= 1')
 
@@ -294,6 +297,7 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
         clips = clip_ratios(cfg, k_ft).to(device)
     notdone_flat = notdone.reshape(n)
     rewards_flat = rewards.reshape(n)
+    ret_flat = ret.reshape(n)
 
     n_pairs = n * k_ft
     mb = min(cfg.minibatch_size, n_pairs)
@@ -320,6 +324,8 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
             if cfg.value_target == 'current':
                 with torch.no_grad():
                     target = rewards_flat[env_i] + cfg.gamma * notdone_flat[env_i] * actor.value(next_states[env_i])
+            elif cfg.value_target == 'return':
+                target = ret_flat[env_i]
             else:
                 target = td_target_rollout[env_i]
             v_loss = 0.5 * (target - v).pow(2).mean()
@@ -373,7 +379,8 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
         'n_minibatches': float(counts), 'epochs': float(epochs_run),
         'advantage_mean_raw': float((ret - values).mean()), 'return_mean': float(ret.mean()),
         'reward_mean': float(rewards.mean()), 'value_mean': float(values.mean()),
-        'explained_variance': _explained_variance(values_after, td_target_rollout),
+        'explained_variance': _explained_variance(
+            values_after, ret_flat if cfg.value_target == 'return' else td_target_rollout),
         'clip_ratio_first': float(clips[0]), 'clip_ratio_last': float(clips[-1]),
     })
     return logs
