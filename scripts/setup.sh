@@ -40,7 +40,9 @@ stamp_want="$(cat requirements.txt constraints.txt | sha256sum | cut -d' ' -f1)"
 stamp_have="$(cat .venv/.setup-stamp 2>/dev/null || true)"
 if [ "$stamp_want" != "$stamp_have" ]; then
   log "installing pinned Python packages (about a minute on a fresh machine)"
-  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt -c constraints.txt
+  # (this machine's pip configuration names local index folders that may be absent: drop those lines)
+  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt -c constraints.txt 2>&1 \
+    | { grep -v 'is ignored: it is neither a file nor a directory' || true; }
   echo "$stamp_want" > .venv/.setup-stamp
 else
   log "Python packages already installed"
