@@ -1,7 +1,7 @@
 # The two commands of the README. Both set everything up first (idempotent, fast when done).
 .PHONY: setup run test bench clean
 
-SCENARIO ?= day_straight
+SCENARIO ?= noon_curves
 EPISODES ?= 1
 
 setup:
