@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,8 @@ from .actions import DEFAULT_ACTION_SPACE, ActionSpace
 from .ddim import DDIMSampler, DiffusionConfig, SampleOutput, TracedEpsNet, trace_eps_net
 from .state_encoder import StateEncoder, StateEncoderConfig
 from .unet1d import UNet1D, UNet1DConfig
+
+from i2d_common.atomic import atomic_torch_save
 
 CHECKPOINT_FORMAT = 'i2d_dpa'
 CHECKPOINT_VERSION = 1
@@ -215,17 +216,7 @@ class DiffusionPolicyActor(nn.Module):
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = {'format': CHECKPOINT_FORMAT, 'version': CHECKPOINT_VERSION,
                    'config': self.cfg.to_dict(), 'state_dict': self.state_dict(), 'extra': extra or {}}
-        fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-        try:
-            with os.fdopen(fd, 'wb') as f:
-                torch.save(payload, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_torch_save(payload, path)
         return path
 
     @staticmethod

@@ -17,7 +17,6 @@ differ, and the model keeps its own.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +24,8 @@ import torch
 from torch import nn
 
 from .config import ConfigError, WorldModelConfig
+
+from i2d_common.atomic import atomic_torch_save
 
 FORMAT = 'i2d_world_model'
 FORMAT_VERSION = 1
@@ -78,19 +79,7 @@ def save_checkpoint(path: str | os.PathLike, model: nn.Module, kind: str, config
         'state_dict': {k: v.detach().cpu() for k, v in model.state_dict().items()},
         'extra': dict(extra or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_torch_save(payload, path)
     return path
 
 

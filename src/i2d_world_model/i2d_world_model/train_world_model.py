@@ -30,7 +30,6 @@ import math
 import os
 import random
 import sys
-import tempfile
 import time
 import typing
 from dataclasses import dataclass
@@ -45,6 +44,8 @@ from torch.utils.data import DataLoader, DistributedSampler
 from . import config as C
 from .dataset import BagClipDataset
 from .world_model import DiffDreamer
+
+from i2d_common.atomic import atomic_torch_save
 
 
 @dataclass
@@ -174,20 +175,6 @@ def parameter_digest(model: nn.Module) -> str:
         h.update(name.encode())
         h.update(p.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """torch.save into a temporary file in the same folder, then os.replace onto `path`."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix='.tmp')
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def rng_state() -> dict:
