@@ -52,7 +52,7 @@ def test_command_line_overrides_the_preset(capsys):
 
 def test_two_iterations_write_csv_png_and_a_loadable_checkpoint(tmp_path):
     out = tmp_path / 'run'
-    main(tiny_args(out, '--run.eval_episodes', 2))
+    main(tiny_args(out, '--run.eval_episodes', 2, '--encoder.pretrain', 'true'))
     log = rows(out)
     assert [int(r['iteration']) for r in log] == [1, 2] and int(log[-1]['env_steps']) == 16
     assert float(log[-1]['step_reward_mean']) > 0 and log[-1]['approx_kl'] != ''

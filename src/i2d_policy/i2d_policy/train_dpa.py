@@ -205,7 +205,9 @@ class TrainConfig:
 
         Sized for ~5-10 minutes per seed on one shared core: EfficientNet width/depth 0.25,
         d_model 64, 1 transformer layer, P = 2 (frames 1 m apart), U-Net dim 16 with one block per
-        level; everything else (H = 9, 11 bins, s_t in R^32, reward, follower) as the paper.
+        level; everything else (H = 9, 11 bins, s_t in R^32, reward, follower) as the paper. The
+        encoder is pretrained (InfoNCE on 512 warm-up steps) and then frozen; PPO uses GAE with a
+        lambda-return critic and gamma = 0.9 per policy step (docs/dpa_training.md says why).
         """
         size = 32
         encoder = StateEncoderConfig(image_size=(size, size), context_length=2, d_model=64, n_layers=1,
@@ -216,12 +218,15 @@ class TrainConfig:
                                             step_embed_dim=16),
                           diffusion=DiffusionConfig(n_steps=10, n_train_timesteps=1000),
                           value_hidden=(128, 128))
-        ppo = PPOConfig(lr_policy=3e-4, lr_value=1e-3, n_epochs=4, minibatch_size=256, clip_ratio=0.02,
-                        gamma=0.95, advantage='td0', ft_steps=0, train_encoder=True, target_kl=0.0)
+        ppo = PPOConfig(lr_policy=1e-3, lr_value=1e-3, n_epochs=4, minibatch_size=128, clip_ratio=0.1,
+                        gamma=0.9, advantage='gae', gae_lambda=0.8, value_target='return', ft_steps=0,
+                        target_kl=0.0)
         env = SimEnvConfig.with_camera(size, size, scenarios=('test_traffic',))
-        run = RunConfig(iterations=40, rollout_steps=32, n_envs=8, out_dir='runs/dpa/demo', reward_scale=0.05,
-                        eval_episodes=24, checkpoint_every=5)
-        return cls(env=env, actor=actor, ppo=ppo, encoder=EncoderTrainingConfig(pretrain=True, freeze='backbone'), run=run)
+        run = RunConfig(iterations=100, rollout_steps=32, n_envs=8, out_dir='runs/dpa/demo', reward_scale=0.05,
+                        eval_episodes=24, checkpoint_every=10)
+        encoder_training = EncoderTrainingConfig(calibrate_bn=True, pretrain=True, freeze='all',
+                                                 warmup_env_steps=512, pretrain_steps=200)
+        return cls(env=env, actor=actor, ppo=ppo, encoder=encoder_training, run=run)
 
     @classmethod
     def tiny(cls) -> 'TrainConfig':
@@ -628,7 +633,10 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, title: str = '',
     for ax, name, label in ((axes[0], 'return_mean', 'episodic return'),
                             (axes[1], 'route_completion', 'route completion %')):
         y = column(name)
-        ax.plot(x, y, 'o-', ms=3, lw=1, label='training episodes (eta = 1)')
+        ax.plot(x, y, 'o', ms=2.5, alpha=0.45, label='training episodes (eta = 1), per iteration')
+        if len(y) >= 5:   # centred 5-iteration mean
+            smooth = np.convolve(np.nan_to_num(y), np.ones(5), 'valid') / np.convolve(~np.isnan(y), np.ones(5), 'valid')
+            ax.plot(x[2:-2], smooth, '-', lw=1.8, c='C0', label='5-iteration mean')
         if reference:
             for key, style in (('before', ':'), ('after', '--')):
                 if f'{key}_{name}' in reference:
