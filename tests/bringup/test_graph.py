@@ -196,3 +196,25 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     bag = read_bag(tmp_path / 'bag')
     assert len(bag['sim/status']) > 10
     assert logs.is_dir()
+
+
+def test_idle_node_stops_on_sigterm(tmp_path):
+    """A node with no traffic at all still exits promptly and cleanly on SIGTERM."""
+    import signal
+    import time
+
+    from i2d_bringup.processes import NodeSpec, node_command
+
+    proc = subprocess.Popen(node_command(NodeSpec('i2d_policy', 'rule_planner')),
+                            env=ros_environment(free_domain_id()), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if 'ready' in line:
+            break
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=10)
+    assert time.monotonic() - t0 < 3.0
+    assert proc.returncode == 0

@@ -6,6 +6,10 @@ import sys
 from typing import Callable
 
 
+#: Period (s) of the no-op timer that lets a quiet node notice SIGTERM.
+SIGNAL_WAKEUP_PERIOD = 0.25
+
+
 def _sigterm_as_interrupt(signum, frame):  # noqa: ARG001
     raise KeyboardInterrupt
 
@@ -38,6 +42,9 @@ def spin_node(make_node: Callable[[], object], args=None, executor: str = 'singl
             ex = SingleThreadedExecutor()
         else:
             raise ValueError(f"executor must be 'single' or 'multi', got {executor!r}")
+        # Python runs the SIGTERM handler only when the executor returns to Python: a node with
+        # no traffic would never see it. A cheap periodic wake-up bounds the delay to 0.25 s.
+        node.create_timer(SIGNAL_WAKEUP_PERIOD, lambda: None)
         ex.add_node(node)
         ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
