@@ -136,7 +136,10 @@ def test_stack_listens_on_loopback_only(tmp_path):
     from i2d_bringup.drive_client import DriveClient
     from i2d_bringup.processes import Stack
 
-    domain = free_domain_id()
+    # Domain ids <= 100 keep the RTPS ports (7400 + 250 d ...) below the ephemeral range, so a
+    # send-only socket can never be mistaken for a receive socket by its port.
+    domain = free_domain_id(start=1)
+    assert domain <= 100
     args = parse_args(['--scenario', SCENARIO, '--record', str(tmp_path / 'bag')])
     stack = Stack(stack_specs(args), ros_environment(domain), tmp_path / 'logs')
     old = os.environ.get('ROS_DOMAIN_ID')
