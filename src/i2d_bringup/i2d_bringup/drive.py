@@ -179,7 +179,7 @@ def main(argv=None) -> int:
     finally:
         client.destroy_node()
         rclpy.try_shutdown()
-        codes = stack.stop(last=('bag_recorder',), drain=1.0)
+        codes = stack.stop(last=('bag_recorder',), drain=2.0)
         bad = {n: c for n, c in codes.items() if c not in (0, -2, 130, None)}
         if bad and code == 0:
             print(f'drive: nodes exited uncleanly: {bad}', file=sys.stderr)
