@@ -252,17 +252,17 @@ class SimBridgeNode(Node):
             self._need_plan = status.plan_due and self.wait_for_plan
             self._have_cmd = self._have_plan = False
             self._published_wall = time.monotonic()
-        # odom and status first: the follower (and planners) start on the tick while the bridge
-        # publishes the rest (each publish costs ~0.2-0.3 ms in rclpy; see docs/benchmarks/bridge.md).
+        # sim/status goes last: it marks the tick as complete. Whoever reacts to it (drive stops
+        # the stack on the final one) has every other message of the tick already published.
         self.pub_odom.publish(_odometry(self.env, stamp))
         self.pub_traffic.publish(_traffic(self.env, stamp))
-        self.pub_status.publish(_status_msg(status, stamp, self.episode, self.timeouts))
         header = Header(stamp=stamp, frame_id='camera')
         self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
         info = self._camera_info
         info.header = header
         self.pub_info.publish(info)
         self.pub_clock.publish(Clock(clock=stamp))
+        self.pub_status.publish(_status_msg(status, stamp, self.episode, self.timeouts))
         if ended:
             self.get_logger().info(
                 f'episode {self.episode} ended ({status.end_reason}) at step {status.step}: '
