@@ -41,7 +41,6 @@ makes a resumed training run continue exactly.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence
 

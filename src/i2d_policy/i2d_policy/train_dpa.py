@@ -1,7 +1,7 @@
 """Train the diffusion policy actor (DPA) with PPO over the denoising MDP.
 
     python -m i2d_policy.train_dpa --preset demo --run.seed 0 --run.out_dir runs/dpa/demo-s0
-    python -m i2d_policy.train_dpa --config runs/dpa/demo-s0/config.json --resume auto --run.iterations 60
+    python -m i2d_policy.train_dpa --run.out_dir runs/dpa/demo-s0 --run.resume auto --run.iterations 150
     torchrun --standalone --nproc_per_node 2 -m i2d_policy.train_dpa --preset demo ...
 
 Model-free here (the policy interacts with :class:`~i2d_policy.policy_env.SimPolicyEnv`); the
@@ -36,9 +36,11 @@ schedule), and :func:`~i2d_policy.ppo.ppo_update` averages the gradients with ``
 episode statistics are summed over ranks; only rank 0 writes logs and checkpoints. At the end
 every rank's parameter digest goes to ``ranks.json`` (they must all be equal).
 
-Encoder (``encoder.pretrain``, ``encoder.freeze``): optionally pretrained first with the temporal
-InfoNCE objective of :mod:`i2d_policy.encoder_pretraining` on frames of random-init rollouts in
-the environment; then the ``freeze`` part stays fixed and the rest trains through PPO (the value
+Encoder (``encoder.calibrate_bn``, ``encoder.pretrain``, ``encoder.freeze``): its BatchNorm
+statistics are set from warm-up frames of the initial policy (an EfficientNet at initialisation
+passes almost nothing in eval mode without them), optionally it is pretrained with the temporal
+InfoNCE objective of :mod:`i2d_policy.encoder_pretraining` on clips of the same warm-up rollouts
+(the demo does, then freezes it all); then the ``freeze`` part stays fixed and the rest trains through PPO (the value
 loss and the policy's log-likelihood, ``ppo.train_encoder``). With a frozen backbone the rollout
 keeps the backbone's tokens and PPO recomputes only the transformer and MLP, which is what makes
 encoder training affordable on a CPU. See docs/dpa_training.md for what each choice gave.
@@ -52,9 +54,7 @@ import dataclasses
 import hashlib
 import inspect
 import json
-import math
 import os
-import sys
 import tempfile
 import time
 import typing
@@ -93,13 +93,16 @@ class EncoderTrainingConfig:
     """How the state encoder is trained: optional contrastive pretraining, then a frozen part, the rest through PPO."""
 
     calibrate_bn: bool = True
-    """Set the backbone's BatchNorm statistics from warm-up frames before RL (at its initialisation an EfficientNet in eval mode passes almost no signal without them)."""
+    """Set the backbone's BatchNorm statistics from the warm-up frames before RL (an EfficientNet at its
+    initialisation passes almost no signal in eval mode without them)."""
     pretrain: bool = False
     """Then train the encoder with temporal InfoNCE (encoder_pretraining.py) on the warm-up clips."""
     freeze: str = 'none'
-    """Part kept fixed during PPO: 'none' (end to end), 'backbone', 'backbone+transformer' or 'all' (sets ppo.train_encoder)."""
+    """Part kept fixed during PPO: 'none' (end to end), 'backbone', 'backbone+transformer' or 'all'
+    (sets ppo.train_encoder)."""
     warmup_env_steps: int = 512
-    """Policy steps (all sub-envs together) of random-init rollouts whose frames calibrate BatchNorm and feed pretraining."""
+    """Policy steps (all sub-envs together) of the initial policy whose frames calibrate BatchNorm and
+    feed pretraining."""
     pretrain_steps: int = 200
     """Pretraining: InfoNCE optimisation steps."""
     pretrain_batch: int = 64
@@ -305,7 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog='python -m i2d_policy.train_dpa', description=__doc__.split('\n\n')[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument('--preset', choices=sorted(PRESETS), default=None,
-                        help="base configuration (default: 'default', the paper's sizes; with --resume: the checkpoint's)")
+                        help="base configuration (default: 'default', the paper's sizes; "
+                             "with --resume: the checkpoint's)")
     parser.add_argument('--config', default=None, help='JSON file of (part of) a TrainConfig, applied over the preset')
     parser.add_argument('--print-config', action='store_true', help='print the resolved config as JSON and exit')
     for name, kind, doc in _leaf_fields(TrainConfig):
@@ -784,8 +788,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if ddp.main:
             pretrain_logs = prepare_encoder(actor, cfg, device, log)
             if pretrain_logs:
-                log(f'[encoder] {int(pretrain_logs["clips"])} warm-up clips, state std {pretrain_logs["state_std"]:.3f}, '
-                    f'{pretrain_logs["total_s"]:.0f} s')
+                log(f'[encoder] {int(pretrain_logs["clips"])} warm-up clips, '
+                    f'state std {pretrain_logs["state_std"]:.3f}, {pretrain_logs["total_s"]:.0f} s')
         if ddp.enabled:
             for t in actor.state_dict().values():
                 dist.broadcast(t, src=0)
@@ -864,8 +868,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         stats = torch.tensor([len(episodes), sum(e.episode_return for e in episodes),
                               sum(e.route_completion for e in episodes), sum(e.success for e in episodes),
                               sum(e.end_reason in ('collision', 'off_road') for e in episodes),
-                              step_reward_sum, float(ticks)], dtype=torch.float64)
-        ddp.all_reduce_sum(stats)
+                              step_reward_sum, float(ticks)],
+                             dtype=torch.float64, device=device)   # (nccl reduces GPU tensors only)
+        stats = ddp.all_reduce_sum(stats).cpu()
         n_ep = max(1.0, float(stats[0]))
         t_iter = time.perf_counter() - t0
         iter_times.append(t_iter)
