@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from i2d_world_model import train_world_model as T
+from i2d_world_model.autoregressive import AutoregressiveWorldModel
 from i2d_world_model.world_model import DiffDreamer
 
 from .test_dataset import record_bag
@@ -43,7 +44,7 @@ def test_three_steps_write_csv_sample_checkpoint_and_resume(bags, tmp_path, caps
         assert all(r[col] != '' for r in log), col
     assert log[-1]['val_loss'] != ''
     assert (out / 'samples' / 'step_000003.png').stat().st_size > 0
-    state = torch.load(out / 'train_state.pt', weights_only=False)
+    state = torch.load(out / 'train_state.pt', weights_only=True)
     assert state['step'] == 3 and 'optimizer' in state and 'rng' in state
     model = DiffDreamer.load(out / 'model.pt')
     assert model.checkpoint_extra['step'] == 3
@@ -54,8 +55,32 @@ def test_three_steps_write_csv_sample_checkpoint_and_resume(bags, tmp_path, caps
     assert T.main(common(bags, out, 5) + ['--resume']) == 0
     log = rows(out / 'log.csv')
     assert [int(r['step']) for r in log] == [1, 2, 3, 4, 5]
-    assert torch.load(out / 'train_state.pt', weights_only=False)['step'] == 5
+    assert torch.load(out / 'train_state.pt', weights_only=True)['step'] == 5
     assert 'resumed from' in capsys.readouterr().out
+
+
+def test_resume_is_exact(bags, tmp_path):
+    """2 + 3 resumed steps (the cut falls mid-epoch: 3 batches per epoch) end with the same parameters
+    as 5 steps in one go: data order, noise and optimizer state are all restored."""
+    one, two = tmp_path / 'one', tmp_path / 'two'
+    assert T.main(common(bags, one, 5) + ['--eval-every', '100']) == 0
+    assert T.main(common(bags, two, 2) + ['--eval-every', '100']) == 0
+    assert T.main(common(bags, two, 5) + ['--eval-every', '100', '--resume']) == 0
+    a = torch.load(one / 'train_state.pt', weights_only=True)['model']
+    b = torch.load(two / 'train_state.pt', weights_only=True)['model']
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_autoregressive_baseline_trains_with_the_same_command(bags, tmp_path, capsys):
+    out = tmp_path / 'ar'
+    assert T.main(common(bags, out, 2) + ['--model', 'autoregressive']) == 0
+    model = AutoregressiveWorldModel.load(out / 'model.pt')
+    assert model.checkpoint_extra['step'] == 2
+    assert (out / 'samples' / 'step_000002.png').stat().st_size > 0 or list((out / 'samples').glob('*.png'))
+    with pytest.raises(SystemExit, match='autoregressive'):   # resuming it as the other model is refused
+        T.main(common(bags, out, 3) + ['--resume'])
 
 
 def test_resume_without_state_fails(bags, tmp_path):

@@ -18,7 +18,7 @@ Writes into --out (rank 0 only):
     args.json, data.json
 
 Distributed: under torchrun (WORLD_SIZE > 1) the model is wrapped in DistributedDataParallel (gloo on
-CPU, nccl on CUDA), each rank reads its shard through a DistributedSampler, rank 0 writes.
+CPU, nccl on CUDA), each rank reads its shard of a per-epoch permutation (`EpochSampler`, restartable mid-epoch), rank 0 writes.
 """
 from __future__ import annotations
 
@@ -39,11 +39,14 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import DataLoader, Sampler
 
 from . import config as C
 from .dataset import BagClipDataset
-from .world_model import DiffDreamer
+from .autoregressive import AutoregressiveWorldModel
+from .world_model import DiffDreamer, WorldModelBase
+
+MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel}
 
 from i2d_common.atomic import atomic_torch_save
 
@@ -56,6 +59,9 @@ class Args:
     """Output folder: log.csv, samples/, train_state.pt, model.pt."""
     preset: str = 'tiny'
     """World-model preset: tiny | default | large (config.py)."""
+    model: str = 'diffdreamer'
+    """diffdreamer (the paper's joint H-frame model) | autoregressive (the one-step baseline of the
+    fidelity study, autoregressive.py): same config, same data, same loss terms."""
     cache_dir: str = ''
     """Per-bag .npz cache folder ('' = <bags>/.wm_cache)."""
     batch_size: int = 8
@@ -128,13 +134,15 @@ def parse_args(argv=None) -> Args:
     args = Args(**vars(ns))
     if args.preset not in ('tiny', 'default', 'large'):
         p.error(f'--preset must be tiny, default or large, got {args.preset!r}')
+    if args.model not in MODELS:
+        p.error(f'--model must be one of {", ".join(MODELS)}, got {args.model!r}')
     return args
 
 
 class LossModule(nn.Module):
     """forward(batch) = model.loss(batch), so that DistributedDataParallel's hooks see the call."""
 
-    def __init__(self, model: DiffDreamer):
+    def __init__(self, model: WorldModelBase):
         super().__init__()
         self.model = model
 
@@ -166,6 +174,40 @@ def plot_log(csv_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
     plt.close(fig)
 
 
+class EpochSampler(Sampler[int]):
+    """Shuffled clip indices, a fresh permutation per epoch from (seed, epoch), sharded over ranks.
+
+    Restartable: `set_epoch(e, skip_batches=k)` resumes epoch e after its first k batches, so a run
+    resumed from train_state.pt sees exactly the clips the uninterrupted run would have seen. Each
+    rank takes every world-th index of the permutation (truncated to a multiple of world), then
+    whole batches only (drop_last) unless a rank holds less than one batch.
+    """
+
+    def __init__(self, n: int, batch_size: int, world: int = 1, rank: int = 0, seed: int = 0):
+        self.n, self.batch_size, self.world, self.rank, self.seed = n, batch_size, world, rank, seed
+        self.per_rank = n // world if n >= world else n
+        self.drop_last = self.per_rank >= batch_size
+        self.epoch, self.skip = 0, 0
+
+    def set_epoch(self, epoch: int, skip_batches: int = 0) -> None:
+        self.epoch, self.skip = int(epoch), int(skip_batches)
+
+    def _mine(self) -> list[int]:
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        perm = torch.randperm(self.n, generator=g)
+        if self.n >= self.world:
+            perm = perm[:self.per_rank * self.world][self.rank::self.world]
+        if self.drop_last:
+            perm = perm[:(len(perm) // self.batch_size) * self.batch_size]
+        return perm[self.skip * self.batch_size:].tolist()
+
+    def __iter__(self):
+        return iter(self._mine())
+
+    def __len__(self) -> int:
+        return len(self._mine())
+
+
 def parameter_digest(model: nn.Module) -> str:
     """sha1 of every parameter's bytes in state_dict order (equal on all DDP ranks after a step)."""
     import hashlib
@@ -178,15 +220,22 @@ def parameter_digest(model: nn.Module) -> str:
 
 
 def rng_state() -> dict:
-    st = {'python': random.getstate(), 'numpy': np.random.get_state(), 'torch': torch.get_rng_state()}
+    """Every RNG the loop draws from, as plain containers and tensors (torch.load(weights_only=True) reads it)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    st = {'python': random.getstate(),
+          'numpy': {'name': name, 'keys': torch.from_numpy(keys.astype(np.int64)), 'pos': int(pos),
+                    'has_gauss': int(has_gauss), 'cached': float(cached)},
+          'torch': torch.get_rng_state()}
     if torch.cuda.is_available():
         st['cuda'] = torch.cuda.get_rng_state_all()
     return st
 
 
 def set_rng_state(st: dict) -> None:
-    random.setstate(st['python'])
-    np.random.set_state(st['numpy'])
+    version, internal, gauss = st['python']
+    random.setstate((version, tuple(internal), gauss))
+    n = st['numpy']
+    np.random.set_state((n['name'], n['keys'].numpy().astype(np.uint32), n['pos'], n['has_gauss'], n['cached']))
     torch.set_rng_state(st['torch'])
     if 'cuda' in st and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(st['cuda'])
@@ -217,7 +266,7 @@ def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagCl
     return train, val, info
 
 
-def sample_picture(model: DiffDreamer, val: BagClipDataset, n: int, path: Path, seed: int = 0) -> None:
+def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Path, seed: int = 0) -> None:
     """PNG: per held-out clip one row: the P+1 context frames | H ground-truth frames | H imagined."""
     from PIL import Image
 
@@ -252,7 +301,7 @@ def sample_picture(model: DiffDreamer, val: BagClipDataset, n: int, path: Path, 
 
 
 @torch.no_grad()
-def validate(model: DiffDreamer, loader: DataLoader, batches: int, seed: int) -> dict[str, float]:
+def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int) -> dict[str, float]:
     """Mean loss terms over the first `batches` held-out batches, with fixed noise (comparable over time)."""
     sums: dict[str, float] = {}
     n = 0
@@ -310,18 +359,23 @@ def main(argv=None) -> int:
         raise SystemExit('train_world_model: no training clips')
 
     torch.manual_seed(args.seed)  # same init on every rank (DDP also broadcasts rank 0's)
-    model = DiffDreamer(cfg).to(device)
+    model = MODELS[args.model](cfg).to(device)
     n_params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    step, epoch = 0, 0
+    step, epoch, epoch_pos = 0, 0, 0
     state_path, model_path = out / 'train_state.pt', out / 'model.pt'
     if args.resume:
         if not state_path.exists():
             raise SystemExit(f'train_world_model: --resume but {state_path} does not exist')
-        st = torch.load(state_path, map_location=device, weights_only=False)
+        st = torch.load(state_path, map_location=device, weights_only=True)
+        saved = st.get('args', {})
+        for key in ('model', 'preset'):
+            if saved.get(key, getattr(Args, key)) != getattr(args, key):
+                raise SystemExit(f'train_world_model: {state_path} was trained with --{key} {saved.get(key)!r}, '
+                                 f'not {getattr(args, key)!r}')
         model.load_state_dict(st['model'])
         opt.load_state_dict(st['optimizer'])
-        step, epoch = int(st['step']), int(st['epoch'])
+        step, epoch, epoch_pos = int(st['step']), int(st['epoch']), int(st.get('epoch_pos', 0))
         set_rng_state(st['rng'][rank] if isinstance(st['rng'], list) and rank < len(st['rng']) else st['rng'][0])
         say(f'resumed from {state_path} at step {step}')
     else:
@@ -336,12 +390,11 @@ def main(argv=None) -> int:
     if world > 1:
         net = nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if dev_type == 'cuda' else None)
 
-    sampler = DistributedSampler(train, num_replicas=world, rank=rank, shuffle=True, seed=args.seed,
-                                 drop_last=True) if world > 1 else None
-    gen = torch.Generator().manual_seed(args.seed)
-    loader = DataLoader(train, batch_size=args.batch_size, shuffle=sampler is None, sampler=sampler,
-                        drop_last=len(train) >= args.batch_size * world, num_workers=args.workers, generator=gen,
-                        persistent_workers=args.workers > 0)
+    sampler = EpochSampler(len(train), args.batch_size, world, rank, args.seed)
+    sampler.set_epoch(epoch, skip_batches=epoch_pos)
+    loader = DataLoader(train, batch_size=args.batch_size, sampler=sampler, drop_last=sampler.drop_last,
+                        num_workers=args.workers, generator=torch.Generator().manual_seed(args.seed + rank),
+                        persistent_workers=False)
     val_loader = DataLoader(val, batch_size=args.batch_size, shuffle=False)
 
     if is_main:
@@ -377,7 +430,7 @@ def main(argv=None) -> int:
             rngs = [rng_state()]
         if is_main:
             atomic_torch_save({'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
-                               'epoch': epoch, 'rng': rngs, 'args': dataclasses.asdict(args),
+                               'epoch': epoch, 'epoch_pos': epoch_pos, 'rng': rngs, 'args': dataclasses.asdict(args),
                                'config': cfg.to_dict()}, state_path)
             model.save(model_path, extra={'step': step, 'preset': args.preset})
 
@@ -387,8 +440,6 @@ def main(argv=None) -> int:
     stop = False
     model.train()
     while not stop:
-        if sampler is not None:
-            sampler.set_epoch(epoch)
         t_data = time.monotonic()
         for batch in loader:
             data_s = time.monotonic() - t_data
@@ -403,6 +454,7 @@ def main(argv=None) -> int:
             gn = nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip if args.grad_clip > 0 else float('inf'))
             opt.step()
             step += 1
+            epoch_pos += 1
             step_s = time.monotonic() - t_step
             window_clips += batch['frames'].shape[0] * world
             window_data += data_s
@@ -447,7 +499,8 @@ def main(argv=None) -> int:
                 break
             t_data = time.monotonic()
         else:
-            epoch += 1
+            epoch, epoch_pos = epoch + 1, 0
+            sampler.set_epoch(epoch)
     say(f'done at step {step} ({(time.monotonic() - t_start) / 60:.1f} min); checkpoint {model_path}')
     digest = parameter_digest(model)
     digests = [None] * world
