@@ -22,7 +22,7 @@ def record_bag(tmp: Path, name: str = 'bag1', episodes: int = 2) -> Path:
     """Drive test_straight for `episodes` episodes with --record; returns the bag folder."""
     bag = tmp / 'bags' / name
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'test_straight', '--episodes', str(episodes),
-           '--seed', '0', '--quiet', '--no-plot', '--run-dir', str(tmp / f'run_{name}'),
+           '--seed', '0', '--planner', 'rule', '--quiet', '--no-plot', '--run-dir', str(tmp / f'run_{name}'),
            '--domain-id', str(free_domain_id()), '--record', str(bag)]
     proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -157,10 +157,11 @@ def test_resize_box_filter():
 def test_record_dataset_passes_planner_options_to_drive(tmp_path):
     from i2d_world_model import record_dataset as R
 
-    args = R.parse_args(['--out', str(tmp_path), '--planner', 'dpa', '--random-init', '--episodes', '2'])
+    args = R.parse_args(['--out', str(tmp_path), '--planner', 'dpa', '--random-init', '--episodes', '2',
+                         '--eta', '1'])
     cmd = R.drive_command(args, 'test_traffic', 3, tmp_path / 'b', tmp_path / 'r')
     assert cmd[1:3] == ['-m', 'i2d_bringup.drive']
     for flag, value in (('--scenario', 'test_traffic'), ('--seed', '3'), ('--episodes', '2'), ('--planner', 'dpa'),
                         ('--record', str(tmp_path / 'b'))):
         assert cmd[cmd.index(flag) + 1] == value
-    assert '--random-init' in cmd
+    assert '--random-init' in cmd and cmd[cmd.index('--eta') + 1] == '1.0'

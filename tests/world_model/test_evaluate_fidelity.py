@@ -78,11 +78,18 @@ def test_command_end_to_end(tmp_path, capsys):
     text = capsys.readouterr().out
     assert 'diffdreamer' in text and 'autoregressive' in text
     rows = list(csv.DictReader(open(out / 'fidelity.csv')))
-    assert len(rows) == 2 * cfg.horizon
-    assert {r['model'] for r in rows} == {'diffdreamer', 'autoregressive'}
+    assert len(rows) == 3 * cfg.horizon
+    assert {r['model'] for r in rows} == {'diffdreamer', 'autoregressive', 'copy_last'}
     assert all(math.isfinite(float(r['psnr_db'])) and -1 <= float(r['ssim']) <= 1 for r in rows)
+    # copy_last by hand: the last context frame against every future frame
+    n_ctx = cfg.context_frames
+    for k in (1, cfg.horizon):
+        want = np.mean([psnr(frames[i, n_ctx - 1], frames[i, n_ctx + k - 1]) for i in range(n)])
+        got = next(float(r['psnr_db']) for r in rows if r['model'] == 'copy_last' and int(r['step']) == k)
+        assert got == pytest.approx(want, abs=1e-3)
     ctl = list(csv.DictReader(open(out / 'controllability.csv')))
-    assert len(ctl) == 2 * cfg.horizon
+    assert len(ctl) == 3 * cfg.horizon
+    assert (out / 'fidelity.png').stat().st_size > 0
     assert (out / 'case_0.png').exists() and (out / 'case_1.png').exists() and not (out / 'case_2.png').exists()
     import cv2
     pic = cv2.imread(str(out / 'case_0.png'))

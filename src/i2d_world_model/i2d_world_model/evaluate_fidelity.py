@@ -13,7 +13,9 @@ trajectory, seeded):
 - PSNR (dB, data range 255, per image then averaged; identical images give inf) and SSIM
   (Gaussian window 11, sigma 1.5, K1 = 0.01, K2 = 0.03, per RGB channel, 'valid' filtering;
   written here, no scikit-image), against the recorded future frame;
-- reward-prediction error |r_hat_k - r_k| (mean) against the recorded rewards.
+- reward-prediction error |r_hat_k - r_k| (mean) against the recorded rewards;
+- the same PSNR / SSIM for `copy_last`, the last context frame repeated: the no-model reference a
+  world model has to beat.
 Controllability: the same context imagined with a constant-left and a constant-right trajectory
 (every step the extreme Delta Y bin, +0.45 m / -0.45 m) must give futures whose image content
 moves the right way: driving left moves the scene RIGHT in the image. `horizontal_shift` finds the
@@ -23,7 +25,7 @@ left future's content lies to the right = correct. Reported per step: mean shift
 fraction of clips with the correct sign (and with the wrong one; shift 0 counts as neither).
 No feature-space distance is computed (FID/FVD need hub weights; NOTES.md section 6).
 
-Outputs in --out: `fidelity.csv` (model, step, psnr_db, ssim, reward_abs_err, n_clips),
+Outputs in --out: `fidelity.csv` (model, step, psnr_db, ssim, reward_abs_err, n_clips), `fidelity.png`,
 `controllability.csv` (model, step, mean_shift_px, frac_correct, frac_wrong, n_clips),
 `case_<i>.png` (rows: context | ground truth; DiffDreamer and baseline with the recorded
 trajectory; DiffDreamer left and right), and the table on stdout.
@@ -188,6 +190,43 @@ def evaluate_model(model, data: dict[str, np.ndarray], seed: int = 0, batch: int
             'frames': frames, 'left': fl, 'right': fr}
 
 
+def evaluate_copy_last(data: dict[str, np.ndarray], n_ctx: int) -> dict:
+    """The trivial reference: every future frame predicted as the last context frame (no model).
+
+    A world model is useful only where it beats this; reward error and controllability do not
+    apply (NaN / 0 shift)."""
+    ctx_last, future = data['frames'][:, n_ctx - 1], data['frames'][:, n_ctx:]
+    n, hz = future.shape[:2]
+    psnrs = np.array([[psnr(ctx_last[i], future[i, k]) for k in range(hz)] for i in range(n)])
+    ssims = np.array([[ssim(ctx_last[i], future[i, k]) for k in range(hz)] for i in range(n)])
+    return {'psnr': psnrs, 'ssim': ssims, 'reward_err': np.full((n, hz), np.nan), 'shift': np.zeros((n, hz))}
+
+
+def plot_fidelity(fid: list[dict], ctl: list[dict], path: Path) -> None:
+    """PNG: PSNR, SSIM, reward error and controllability (fraction correct) per horizon step."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
+    panels = [('psnr_db', 'PSNR (dB)', fid), ('ssim', 'SSIM', fid), ('reward_abs_err', '|r_hat - r|', fid),
+              ('frac_correct', 'controllability: fraction correct', ctl)]
+    for ax, (key, title, rows) in zip(axes, panels):
+        for name in dict.fromkeys(r['model'] for r in rows):
+            pts = [(r['step'], r[key]) for r in rows if r['model'] == name and np.isfinite(r[key])]
+            if pts and not (key == 'frac_correct' and name == 'copy_last'):
+                ax.plot(*zip(*pts), marker='o', ms=3, label=name)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel('horizon step k (policy steps ahead)', fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    tmp = str(path) + '.tmp.png'
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
 def summary_rows(name: str, res: dict) -> tuple[list[dict], list[dict]]:
     fid, ctl = [], []
     n, hz = res['psnr'].shape
@@ -263,6 +302,8 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--batch', type=int, default=4)
     ap.add_argument('--threads', type=int, default=0, help='torch threads (0 = default)')
+    ap.add_argument('--no-copy-last', action='store_true',
+                    help="leave out the 'copy_last' reference (the last context frame as every future frame)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -291,8 +332,16 @@ def main(argv=None) -> int:
         a, b = summary_rows(name, results[name])
         fid += a
         ctl += b
+    if not args.no_copy_last:
+        a, b = summary_rows('copy_last', evaluate_copy_last(data, cfg.context_frames))
+        fid += a
+        ctl += b
     _write_csv(out / 'fidelity.csv', fid)
     _write_csv(out / 'controllability.csv', ctl)
+    try:
+        plot_fidelity(fid, ctl, out / 'fidelity.png')
+    except ImportError as exc:  # matplotlib missing: the CSVs are the record
+        print(f'no fidelity.png ({exc})')
     n_ctx = cfg.context_frames
     for i in range(min(args.pictures, len(data['frames']))):
         rows = [(f'{n} (recorded)', r['frames'][i]) for n, r in results.items()]

@@ -9,8 +9,8 @@ Each run calls the `drive` entry script (`python -m i2d_bringup.drive`) with `--
 already is kept and skipped (rerunning the command fills in what is missing). Planner options are
 passed through to `drive`.
 
-Exploration noise on the rule planner's plans is not offered: the rule planner has no noise
-parameter and `drive` no hook to insert one; adding it means a parameter on `rule_planner_node`.
+Exploration: `--planner dpa --eta 1` records the DPA's stochastic policy (the paper's data come
+from rollouts of the policy being trained). The rule planner has no noise parameter.
 """
 from __future__ import annotations
 
@@ -32,6 +32,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--planner', choices=['rule', 'dpa'], default='rule', help='passed to drive')
     p.add_argument('--checkpoint', type=Path, default=None, help='--planner dpa: passed to drive')
     p.add_argument('--random-init', action='store_true', help='--planner dpa: passed to drive')
+    p.add_argument('--eta', type=float, default=None,
+                   help='--planner dpa: DDIM eta passed to drive (1 = the stochastic, exploring policy)')
     p.add_argument('--camera-size', nargs=2, type=int, metavar=('W', 'H'), default=None, help='passed to drive')
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode (drive)')
     return p.parse_args(argv)
@@ -49,6 +51,8 @@ def drive_command(args: argparse.Namespace, scenario: str, seed: int, bag: Path,
         cmd += ['--checkpoint', str(args.checkpoint)]
     if args.random_init:
         cmd.append('--random-init')
+    if args.eta is not None:
+        cmd += ['--eta', str(args.eta)]
     if args.camera_size is not None:
         cmd += ['--camera-size', *map(str, args.camera_size)]
     return cmd
