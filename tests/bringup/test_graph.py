@@ -16,7 +16,7 @@ SCENARIO = 'test_straight'
 
 def run_drive(tmp: Path, name: str, *extra: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', SCENARIO, '--episodes', '1',
-           '--seed', '3', '--quiet', '--no-plot', '--run-dir', str(tmp / name),
+           '--seed', '3', '--planner', 'rule', '--quiet', '--no-plot', '--run-dir', str(tmp / name),
            '--domain-id', str(free_domain_id()), *extra]
     return subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True, timeout=timeout)
 
@@ -58,9 +58,12 @@ def test_bag_holds_every_message_published(two_runs):
     _, metrics, bag = two_runs[0]
     steps = metrics['episodes'][0]['steps']
     # One message per tick (steps + the reset tick) on every tick topic.
-    for topic in ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status', 'sim/traffic'):
+    for topic in ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status'):
         assert len(bag[topic]) == steps + 1, topic
     statuses = bag['sim/status']
+    # sim/traffic on the policy steps only, stamped as their status
+    due = [s.header.stamp for s in statuses if s.plan_due]
+    assert [m.header.stamp for m in bag['sim/traffic']] == due
     assert [s.step for s in statuses] == list(range(steps + 1))
     # A command answered every tick but the last; a plan on every plan_due tick.
     assert len(bag['cmd']) == steps
@@ -140,7 +143,7 @@ def test_stack_listens_on_loopback_only(tmp_path):
     # send-only socket can never be mistaken for a receive socket by its port.
     domain = free_domain_id(start=1)
     assert domain <= 100
-    args = parse_args(['--scenario', SCENARIO, '--record', str(tmp_path / 'bag')])
+    args = parse_args(['--scenario', SCENARIO, '--planner', 'rule', '--record', str(tmp_path / 'bag')])
     stack = Stack(stack_specs(args), ros_environment(domain), tmp_path / 'logs')
     old = os.environ.get('ROS_DOMAIN_ID')
     os.environ['ROS_DOMAIN_ID'] = str(domain)
@@ -176,7 +179,7 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     import signal
     import time
 
-    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--quiet',
+    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--planner', 'rule', '--quiet',
            '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
            '--record', str(tmp_path / 'bag')]
     proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

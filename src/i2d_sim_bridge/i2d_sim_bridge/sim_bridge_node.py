@@ -1,9 +1,9 @@
 """The ``sim_bridge`` node: the ROS face of :class:`~i2d_sim_bridge.driving_env.DrivingEnv`.
 
 Publishes per 20 Hz tick, all with the tick's simulation stamp: ``camera/image_raw`` (rgb8),
-``camera/camera_info``, ``odom`` (map -> base_link), ``sim/status`` (StepStatus), ``sim/traffic``
-(ground-truth poses of the other vehicles in base_link, for the privileged rule-based planner) and
-``clock``. Subscribes ``cmd`` (TwistStamped: speed, yaw rate) and ``plan`` (its first dY is the
+``camera/camera_info``, ``odom`` (map -> base_link), ``sim/status`` (StepStatus) and ``clock``;
+on policy steps (``plan_due`` ticks) also ``sim/traffic`` (ground-truth poses of the other
+vehicles in base_link, for the privileged rule-based planner, which plans only then). Subscribes ``cmd`` (TwistStamped: speed, yaw rate) and ``plan`` (its first dY is the
 action in effect, the reward's |dY| term). Serves ``sim/reset``.
 
 Modes (INTERFACES.md):
@@ -255,7 +255,8 @@ class SimBridgeNode(Node):
         # sim/status goes last: it marks the tick as complete. Whoever reacts to it (drive stops
         # the stack on the final one) has every other message of the tick already published.
         self.pub_odom.publish(_odometry(self.env, stamp))
-        self.pub_traffic.publish(_traffic(self.env, stamp))
+        if status.plan_due:  # only the planners read it, and only on policy steps
+            self.pub_traffic.publish(_traffic(self.env, stamp))
         header = Header(stamp=stamp, frame_id='camera')
         self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
         info = self._camera_info
