@@ -83,3 +83,24 @@ def test_quaternion_yaw_round_trip():
         q = Q()
         q.x, q.y, q.z, q.w = yaw_to_quaternion(yaw)
         assert quaternion_to_yaw(q) == pytest.approx(yaw)
+
+
+def test_resolve_device_auto_cpu_and_clear_errors():
+    import pytest
+    import torch
+
+    from i2d_common.device import resolve_device
+
+    class SetupError(Exception):
+        pass
+
+    assert resolve_device('auto').type == ('cuda' if torch.cuda.is_available() else 'cpu')
+    assert resolve_device('').type == resolve_device('auto').type
+    assert resolve_device(' cpu ') == torch.device('cpu')
+    with pytest.raises(SetupError, match='not a torch device'):
+        resolve_device('gpu0', SetupError)
+    with pytest.raises(SetupError, match="only 'cpu' and 'cuda'"):
+        resolve_device('meta', SetupError)
+    if not torch.cuda.is_available():
+        with pytest.raises(SetupError, match='CUDA is not available'):
+            resolve_device('cuda', SetupError)

@@ -61,6 +61,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 from torch import nn
 
+from i2d_common.device import resolve_device as _resolve_device
 from i2d_common.image import ImageFormatError, image_to_numpy
 from i2d_common.node_main import spin_node
 from i2d_common.params import ParamSpec, declare, validate_update
@@ -139,19 +140,8 @@ class DPAPlannerConfig:
 
 
 def resolve_device(name: str) -> torch.device:
-    """'auto' -> cuda if available else cpu; 'cuda' without a GPU is a :class:`PlannerSetupError`."""
-    name = (name or 'auto').strip()
-    if name == 'auto':
-        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError) as exc:
-        raise PlannerSetupError(f"device {name!r} is not a torch device ('auto', 'cpu', 'cuda', 'cuda:N')") from exc
-    if device.type == 'cuda' and not torch.cuda.is_available():
-        raise PlannerSetupError(f"device {name!r} asked for, but CUDA is not available (use 'auto' or 'cpu')")
-    if device.type not in ('cpu', 'cuda'):
-        raise PlannerSetupError(f"device {name!r}: only 'cpu' and 'cuda' are supported")
-    return device
+    """'auto' -> cuda if available else cpu; an unusable device is a :class:`PlannerSetupError`."""
+    return _resolve_device(name, PlannerSetupError)
 
 
 def plan_seed(seed: int, *keys: int) -> int:

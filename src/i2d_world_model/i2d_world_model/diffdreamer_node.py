@@ -42,6 +42,7 @@ import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
+from i2d_common.device import resolve_device as _resolve_device
 from i2d_common.image import ImageFormatError, image_to_numpy, numpy_to_image
 from i2d_common.node_main import spin_node
 from i2d_common.params import ParamSpec, declare
@@ -78,16 +79,8 @@ class ServerConfig:
 
 
 def resolve_device(name: str) -> torch.device:
-    name = (name or 'auto').strip()
-    if name == 'auto':
-        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, ValueError) as exc:
-        raise WorldModelSetupError(f"device {name!r} is not a torch device ('auto', 'cpu', 'cuda', 'cuda:N')") from exc
-    if dev.type == 'cuda' and not torch.cuda.is_available():
-        raise WorldModelSetupError(f'device {name!r} requested but CUDA is not available')
-    return dev
+    """'auto' -> cuda if available else cpu; an unusable device is a :class:`WorldModelSetupError`."""
+    return _resolve_device(name, WorldModelSetupError)
 
 
 def build_model(cfg: ServerConfig) -> DiffDreamer:
