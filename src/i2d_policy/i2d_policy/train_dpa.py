@@ -53,9 +53,9 @@ import csv
 import dataclasses
 import hashlib
 import inspect
+import io
 import json
 import os
-import tempfile
 import time
 import typing
 from dataclasses import dataclass, field
@@ -67,6 +67,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from i2d_common.atomic import atomic_write
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 
 from .ddim import DiffusionConfig
@@ -583,22 +584,6 @@ def parameter_digest(module: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then move the file into place."""
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)   # mkstemp makes 0600 files: give logs and plots the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 CSV_FIELDS = ('iteration', 'env_steps', 'episodes', 'return_mean', 'route_completion', 'success_rate',
               'collision_rate', 'step_reward_mean', 'pg_loss', 'value_loss', 'approx_kl', 'clipfrac',
               'explained_variance', 'grad_norm', 'ratio_max_dev', 'epochs', 'time_rollout_s',
@@ -617,12 +602,11 @@ def read_log(path: Path) -> list[dict[str, str]]:
 
 
 def write_log(path: Path, rows: list[dict[str, Any]]) -> None:
-    def write(tmp: str) -> None:
-        with open(tmp, 'w', newline='') as f:
-            w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction='ignore')
-            w.writeheader()
-            w.writerows(rows)
-    _atomic_write(path, write)
+    text = io.StringIO(newline='')
+    w = csv.DictWriter(text, fieldnames=CSV_FIELDS, extrasaction='ignore')
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(path, lambda f: f.write(text.getvalue().encode()))
 
 
 def plot_learning_curve(rows: list[dict[str, Any]], path: Path, title: str = '',
@@ -661,7 +645,7 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, title: str = '',
     axes[2].grid(alpha=0.3)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format='png'))
+    atomic_write(path, lambda f: fig.savefig(f, dpi=90, format='png'))
     plt.close(fig)
 
 
