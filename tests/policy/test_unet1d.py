@@ -20,6 +20,7 @@ def test_shapes_and_padding(mults, padded):
 
 def test_default_is_diffuser_like():
     cfg = UNet1DConfig()
+    assert (cfg.dim_mults, cfg.blocks_per_level, cfg.mid_blocks) == ((1, 2), 1, 1)  # the latency choice
     net = UNet1D(cfg)
     convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv1d) and m.kernel_size == (5,)]
     assert convs and all(m.padding == (2,) for m in convs)

@@ -67,9 +67,9 @@ def main(argv: list[str] | None = None) -> None:
                 print(f'{name:44s} {med:8.1f} ms ({low:.1f})')
 
     sampler = DDIMSampler(DiffusionConfig(n_steps=args.steps))
-    variants = [('U-Net default (1,2) x2 blocks', UNet1DConfig()),
-                ('U-Net (1,2) x1 block', UNet1DConfig(blocks_per_level=1, mid_blocks=1)),
-                ('U-Net (1,2,4) x2 blocks', UNet1DConfig(dim_mults=(1, 2, 4)))]
+    variants = [('U-Net default (1,2) x1 block', UNet1DConfig()),
+                ('U-Net (1,2) x2 blocks (Diffuser counts)', UNet1DConfig(blocks_per_level=2, mid_blocks=2)),
+                ('U-Net (1,2,4) x2 blocks', UNet1DConfig(dim_mults=(1, 2, 4), blocks_per_level=2, mid_blocks=2))]
     for name, cfg in variants:
         net = UNet1D(cfg).eval()
         n_params = sum(p.numel() for p in net.parameters()) / 1e6

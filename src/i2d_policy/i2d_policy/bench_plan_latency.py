@@ -19,8 +19,8 @@ requests alternate between the processes.
 
 Without ``--checkpoint`` the paper-size actor is randomly initialised (latency does not depend on
 the weights). ``--compile`` adds a variant whose U-Net step is ``torch.compile``'d (inductor);
-``--small-unet`` adds ``traced`` on an actor whose U-Net has one residual block per level and one
-middle block (an architecture choice for the trainer, not the default actor: another network).
+``--diffuser-unet`` adds ``traced`` on an actor whose U-Net has Diffuser's two residual blocks per
+level and two middle blocks (the default before the latency work: another network).
 The machine's load (``/proc/loadavg``) is recorded before and after each part.
 """
 from __future__ import annotations
@@ -141,15 +141,15 @@ def in_core(args, log: Callable[[str], None]) -> tuple[list[Variant], dict[str, 
             info['setup_s'][name] = planner.setup_seconds
         log(f'  {name}: set up in {info["setup_s"][name]:.1f} s')
         variants.append(Variant(name, planner=planner, threads=args.threads))
-    if args.small_unet:
+    if args.diffuser_unet:
         from .dpa import DPAConfig, DiffusionPolicyActor
         from .unet1d import UNet1DConfig
         torch.manual_seed(0)
-        small = DiffusionPolicyActor(DPAConfig(unet=UNet1DConfig(blocks_per_level=1, mid_blocks=1),
-                                               diffusion=actor.sampler.cfg)).eval()
-        planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=args.threads, warmup=3), actor=small)
-        info['setup_s']['traced_small_unet'] = planner.setup_seconds
-        variants.append(Variant('traced_small_unet', planner=planner, threads=args.threads))
+        big = DiffusionPolicyActor(DPAConfig(unet=UNet1DConfig(blocks_per_level=2, mid_blocks=2),
+                                             diffusion=actor.sampler.cfg)).eval()
+        planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=args.threads, warmup=3), actor=big)
+        info['setup_s']['traced_diffuser_unet'] = planner.setup_seconds
+        variants.append(Variant('traced_diffuser_unet', planner=planner, threads=args.threads))
     for n in args.thread_variants:
         planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=n, warmup=3), actor=actor)
         info['setup_s'][f'traced_{n}threads'] = planner.setup_seconds
@@ -311,8 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled'],
                     choices=('naive', 'compiled') + FAST_PATHS, help='in-core variants')
     ap.add_argument('--compile', action='store_true', help="add the 'compiled' variant (torch.compile)")
-    ap.add_argument('--small-unet', action='store_true',
-                    help="add 'traced_small_unet': U-Net with 1 block per level and 1 middle block")
+    ap.add_argument('--diffuser-unet', action='store_true',
+                    help="add 'traced_diffuser_unet': U-Net with 2 blocks per level and 2 middle blocks")
     ap.add_argument('--thread-variants', type=int, nargs='*', default=[],
                     help="add 'traced_<n>threads' variants run with n torch threads")
     ap.add_argument('--ros', action='store_true', help='also measure through ROS (node processes)')

@@ -8,8 +8,8 @@ over the horizon with the bins as channels (Janner et al., "Planning with Diffus
   FiLM input is ``[step embedding, s_t]``; the step embedding is sinusoidal(t) -> MLP. Diffuser
   only adds a time embedding and conditions by inpainting; conditioning on the state needs FiLM
   (per-channel scale and shift), as DPPO's Unet1D does (NOTES.md section 6);
-- one level per entry of ``dim_mults``: ``blocks_per_level`` (2) residual blocks then a
-  strided-conv Downsample1d (none after the last level); ``mid_blocks`` (2) middle blocks; the
+- one level per entry of ``dim_mults``: ``blocks_per_level`` (1; Diffuser: 2) residual blocks then a
+  strided-conv Downsample1d (none after the last level); ``mid_blocks`` (1; Diffuser: 2) middle blocks; the
   mirror image with skip concatenations and transposed-conv Upsample1d; a final Conv1dBlock and a
   1x1 conv back to ``n_bins`` channels.
 
@@ -22,9 +22,9 @@ parameters depend only on (t, s_t), not on the noisy plan, so :meth:`UNet1D.film
 for every block in one call and :meth:`UNet1D.forward_with_film` reuses them: the sampler computes
 the FiLM of all K steps at once before its loop. Measured on the 2-core CPU of NOTES.md section 7
 (1 thread, K = 50, batch 1, eager / traced+frozen; ``python -m i2d_policy.bench_dpa``):
-dim 32, mults (1, 2, 4) (1.09 M parameters): 72 / 45 ms; (1, 2) (the default, 0.29 M): 34 / 20 ms;
-(1, 2) with one block per level and one middle block (0.16 M): 20 / 12 ms. Batch 64: 326 / 307 ms
-for the default.
+dim 32, mults (1, 2, 4) (1.09 M parameters): 72 / 45 ms; (1, 2) with two blocks per level and two
+middle blocks (Diffuser's counts, 0.29 M): 34 / 20 ms; (1, 2) with one block per level and one
+middle block (the default, 0.16 M): 20 / 12 ms. Batch 64: 326 / 307 ms with two blocks.
 """
 from __future__ import annotations
 
@@ -52,10 +52,12 @@ class UNet1DConfig:
     """Channel multipliers per level; ``len(dim_mults) - 1`` down/upsamplings. Diffuser uses (1, 2, 4, 8)
     for horizons of 32+; H = 9 gets two levels (9 -> 10 -> 5), which halves the sampler's latency
     against three (module docstring)."""
-    blocks_per_level: int = 2
-    """Residual blocks per down and per up level (Diffuser: 2)."""
-    mid_blocks: int = 2
-    """Residual blocks at the lowest resolution (Diffuser: 2)."""
+    blocks_per_level: int = 1
+    """Residual blocks per down and per up level. Diffuser uses 2; 1 is the default here because
+    the sampler runs the U-Net K = 50 times per plan and one block per level cuts the plan latency
+    by a third (docs/benchmarks/dpa_latency.md)."""
+    mid_blocks: int = 1
+    """Residual blocks at the lowest resolution (Diffuser: 2; 1 here, as ``blocks_per_level``)."""
     kernel_size: int = 5
     """Temporal kernel of the convolutions."""
     n_groups: int = 8
