@@ -83,6 +83,22 @@ def test_same_seed_gives_identical_odometry(two_runs):
     assert odom_a == odom_b
 
 
+def test_main_job_drives_with_the_shipped_dpa(tmp_path):
+    """`drive` with its defaults: the DPA node on the shipped checkpoint, the bridge's camera at
+    the checkpoint's frame size, a whole lockstep episode (test_traffic: 30 m) without timeouts."""
+    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'test_traffic', '--episodes', '1',
+           '--seed', '0', '--quiet', '--no-plot', '--run-dir', str(tmp_path / 'run'),
+           '--domain-id', str(free_domain_id())]
+    proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    ep = json.loads((tmp_path / 'run' / 'metrics.json').read_text())['episodes'][0]
+    assert ep['steps'] > 10 and ep['route_completion'] > 0.0
+    assert ep['lockstep_timeouts'] == 0
+    log = (tmp_path / 'run' / 'logs' / 'dpa_policy.log').read_text()
+    assert 'dpa_default.pt' in log, log[-2000:]
+    assert not (tmp_path / 'run' / 'logs' / 'rule_planner.log').exists()
+
+
 def test_dead_node_is_reported_and_exit_is_nonzero(tmp_path):
     proc = run_drive(tmp_path, 'bad', '--scenario', 'no_such_scenario', '--connect-timeout', '20')
     assert proc.returncode != 0
@@ -191,7 +207,7 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
         lines.append(line)
         if 'graph connected' in line:
             break
-    time.sleep(2.0)  # let it drive a little
+    time.sleep(4.0)  # let it drive a little (under load the first reset may wait for discovery)
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, ''.join(lines) + out
@@ -200,7 +216,8 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     assert not pids_alive, f'processes left running: {pids_alive}'
     # The recorder closed its bag on the way down: it is complete and readable.
     bag = read_bag(tmp_path / 'bag')
-    assert len(bag['sim/status']) > 10
+    steps = [s.step for s in bag['sim/status']]
+    assert steps and steps == list(range(len(steps))), steps[:20]
     assert logs.is_dir()
 
 

@@ -3,7 +3,9 @@
 Publishes per 20 Hz tick, all with the tick's simulation stamp: ``camera/image_raw`` (rgb8),
 ``camera/camera_info``, ``odom`` (map -> base_link), ``sim/status`` (StepStatus) and ``clock``;
 on policy steps (``plan_due`` ticks) also ``sim/traffic`` (ground-truth poses of the other
-vehicles in base_link, for the privileged rule-based planner, which plans only then). Subscribes ``cmd`` (TwistStamped: speed, yaw rate) and ``plan`` (its first dY is the
+vehicles in base_link, for the privileged rule-based planner, which plans only then). A topic
+without subscribers is skipped (its message is not even built) except ``sim/status``; a node that
+must see an episode from its first tick is named in ``required_subscribers``. Subscribes ``cmd`` (TwistStamped: speed, yaw rate) and ``plan`` (its first dY is the
 action in effect, the reward's |dY| term). Serves ``sim/reset``.
 
 Modes (INTERFACES.md):
@@ -254,15 +256,21 @@ class SimBridgeNode(Node):
             self._published_wall = time.monotonic()
         # sim/status goes last: it marks the tick as complete. Whoever reacts to it (drive stops
         # the stack on the final one) has every other message of the tick already published.
-        self.pub_odom.publish(_odometry(self.env, stamp))
-        if status.plan_due:  # only the planners read it, and only on policy steps
+        # A message nobody subscribes to is not built (each publish costs ~0.3 ms in rclpy,
+        # docs/benchmarks/bridge.md); with the rule planner and no recorder nothing reads the camera.
+        if _read(self.pub_odom):
+            self.pub_odom.publish(_odometry(self.env, stamp))
+        if status.plan_due and _read(self.pub_traffic):  # its readers plan only on policy steps
             self.pub_traffic.publish(_traffic(self.env, stamp))
         header = Header(stamp=stamp, frame_id='camera')
-        self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
-        info = self._camera_info
-        info.header = header
-        self.pub_info.publish(info)
-        self.pub_clock.publish(Clock(clock=stamp))
+        if _read(self.pub_image):
+            self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
+        if _read(self.pub_info):
+            info = self._camera_info
+            info.header = header
+            self.pub_info.publish(info)
+        if _read(self.pub_clock):
+            self.pub_clock.publish(Clock(clock=stamp))
         self.pub_status.publish(_status_msg(status, stamp, self.episode, self.timeouts))
         if ended:
             self.get_logger().info(
@@ -284,6 +292,11 @@ class SimBridgeNode(Node):
             elif p.name == 'auto_reset':
                 self.auto_reset = bool(p.value)
         return SetParametersResult(successful=True)
+
+
+def _read(pub) -> bool:
+    """Whether a publisher has a subscriber (rcl's matched count, a few microseconds)."""
+    return pub.get_subscription_count() > 0
 
 
 def _parse_required(entries) -> dict[str, int]:
