@@ -119,3 +119,24 @@ def test_determinism_and_state_replay():
         assert torch.equal(o1, o2) and torch.equal(r1, r2)
     with pytest.raises(ValueError, match='n_envs'):
         make_env(3).set_state(state)
+
+
+def test_driving_state_labels_read_the_ground_truth():
+    from i2d_policy.policy_env import DRIVING_STATE_LABELS, ROOM_SCALE, driving_state_labels
+
+    env = SimPolicyEnv(1, config=SimEnvConfig.with_camera(32, 32, scenarios=('test_traffic',)), context_length=1)
+    env.reset(0)
+    sub = env._subs[0]
+    st, traffic = sub.last_status, sub.env.traffic_in_base_link()
+    lab = env.driving_state()[0].numpy()
+    assert lab.shape == (len(DRIVING_STATE_LABELS),)
+    np.testing.assert_allclose(lab, driving_state_labels(st, traffic))
+    assert lab[0] == pytest.approx(st.lane_offset / st.lane_width, abs=1e-6)
+    # test_traffic: one slow car ahead in the ego's lane (its rear bumper 14 m ahead at most)
+    lead = traffic[np.argmin(np.abs(traffic[:, 1]))]
+    room = lead[0] - 0.5 * lead[3] - 0.5 * 4.8   # bumper to bumper, the rule planner's 4.8 m ego length
+    assert lab[3] * ROOM_SCALE == pytest.approx(room, abs=0.3)
+    exists_left, exists_right = st.lane_index > 0, st.lane_index < st.lane_count - 1
+    assert (lab[5], lab[6]) == (float(exists_left), float(exists_right))
+    for j, exists in ((2, exists_left), (4, exists_right)):
+        assert lab[j] == (1.0 if exists else 0.0)   # nothing ahead in the adjacent lanes

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from i2d_policy.encoder_pretraining import (ContrastivePretrainConfig, TemporalContrastiveHead,
-                                            freeze, pretrain_step, trainable_parameters, unfreeze)
+from i2d_policy.encoder_pretraining import (ContrastivePretrainConfig, StateLabelHead, TemporalContrastiveHead,
+                                            freeze, linear_probe_r2, pretrain_step, trainable_parameters,
+                                            unfreeze)
 from i2d_policy.state_encoder import FrameContext, StateEncoder, StateEncoderConfig, frame_to_chw
 
 from .conftest import tiny_encoder_config
@@ -141,6 +142,51 @@ def test_pretrain_step_reduces_the_infonce_loss():
     assert last < first - 0.3, (first, last)
     with pytest.raises(ValueError):
         head.loss(enc, batch[:, :2])
+
+
+def test_label_term_teaches_s_t_where_the_square_is():
+    """With the driving-state term the square's position becomes linearly readable from s_t
+    (held-out clips, a linear probe), much better than at initialisation."""
+    torch.manual_seed(0)
+    enc = StateEncoder(tiny_encoder_config())
+    head = TemporalContrastiveHead.for_encoder(enc, ContrastivePretrainConfig(temperature=0.2))
+    n = enc.cfg.n_frames
+    clips = moving_square_clips(192, n + 1)
+    # label: the square's centre in the context's last frame (where the colour is), scaled to ~1
+    last = clips[:, n - 1].float().sum(dim=1)  # (B, h, w)
+    ys, xs = torch.meshgrid(torch.arange(last.shape[1]), torch.arange(last.shape[2]), indexing='ij')
+    mass = last.sum(dim=(1, 2)).clamp_min(1)
+    labels = torch.stack([(last * ys).sum(dim=(1, 2)) / mass, (last * xs).sum(dim=(1, 2)) / mass], 1) / 32
+
+    def probe() -> torch.Tensor:   # fits on the first 160 clips, scores the last 32 (never trained on)
+        enc.eval()
+        with torch.no_grad():
+            return linear_probe_r2(enc(clips[:, :n]), labels, train_fraction=160 / 192)
+
+    before = probe()
+    label_head = StateLabelHead(enc.cfg.state_dim, 2)
+    opt = torch.optim.Adam(list(enc.parameters()) + list(head.parameters()) + list(label_head.parameters()),
+                           lr=1e-2)
+    g = torch.Generator().manual_seed(1)
+    logs = []
+    for _ in range(60):
+        idx = torch.randperm(160, generator=g)[:32]
+        logs.append(pretrain_step(enc, {'frames': clips[idx], 'labels': labels[idx]}, opt, head, label_head, 1.0))
+    assert np.mean([l['label_mse'] for l in logs[-5:]]) < 0.5 * np.mean([l['label_mse'] for l in logs[:5]])
+    after = probe()
+    assert float(after.mean()) > 0.4 and float((after - before).mean()) > 0.3, (before, after)
+    with pytest.raises(ValueError, match='labels'):
+        pretrain_step(enc, {'frames': clips[:4]}, opt, head, label_head, 1.0)
+
+
+def test_linear_probe_r2_hand_cases():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(200, 3, generator=g)
+    y = torch.stack([2 * x[:, 0] - x[:, 2] + 0.5, torch.randn(200, generator=g), torch.full((200,), 3.0)], 1)
+    r2 = linear_probe_r2(x, y)
+    assert r2[0] > 0.999 and abs(float(r2[1])) < 0.1 and r2[2] == 0.0
+    with pytest.raises(ValueError):
+        linear_probe_r2(x[:3], y[:3])
 
 
 @pytest.mark.parametrize('part', ['backbone', 'backbone+transformer', 'all'])

@@ -25,6 +25,15 @@ Caveat: clips from the same moment of the same episode are near-duplicates and a
 negatives; a batch should draw clips from different episodes or far-apart times (the data
 loader's job), and the temperature should not be too small.
 
+Optional supervised term (``train_dpa``'s ``encoder.state_labels`` weight): a linear head on
+``s_t`` regresses the simulator's ground truth of the context's last frame
+(``policy_env.driving_state_labels``: lane offset, heading error, room ahead in the ego's and the
+adjacent lanes, which adjacent lanes exist), added to the InfoNCE loss. Why: InfoNCE alone left
+the room to the car ahead weakly readable from s_t (linear R^2 0.24-0.45, docs/dpa_training.md),
+and that is what a lane change has to be timed on. The labels are PRIVILEGED: they shape the
+representation during pretraining only; the policy still sees frames alone. :func:`linear_probe_r2`
+measures what s_t carries.
+
 Freezing: :func:`freeze` stops gradients into the backbone (``'backbone'``: EfficientNet and its
 token projection), the backbone and the transformer (``'backbone+transformer'``), or the whole
 encoder (``'all'``), and keeps the frozen part in eval mode even when the encoder is switched to
@@ -73,8 +82,10 @@ class TemporalContrastiveHead(nn.Module):
         """A head sized for ``encoder``."""
         return cls(encoder.cfg.state_dim, encoder.cfg.d_model, cfg)
 
-    def loss(self, encoder: StateEncoder, frames: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """frames (B, P+2, 3, H, W): P+1 context frames then the next one -> (loss, logs)."""
+    def loss(self, encoder: StateEncoder, frames: torch.Tensor,
+             return_state: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+        """frames (B, P+2, 3, H, W): P+1 context frames then the next one -> (loss, logs)
+        (and s_t (B, state_dim) third with ``return_state``)."""
         n_ctx = encoder.cfg.n_frames
         if frames.ndim != 5 or frames.shape[1] != n_ctx + 1:
             raise ValueError(f'frames must be (B, {n_ctx + 1}, 3, H, W) (context + next frame), '
@@ -97,23 +108,65 @@ class TemporalContrastiveHead(nn.Module):
             neg = (logits.sum() - logits.diagonal().sum()) / max(1, b * b - b) * self.cfg.temperature
         logs = {'loss': float(loss.detach()), 'top1': float(acc), 'pos_cos': float(pos),
                 'neg_cos': float(neg), 'state_std': float(s.detach().std(dim=0).mean())}
-        return loss, logs
+        return (loss, logs, s) if return_state else (loss, logs)
+
+
+class StateLabelHead(nn.Module):
+    """Linear s_t -> driving-state labels, trained by MSE beside InfoNCE (module docstring)."""
+
+    def __init__(self, state_dim: int, n_labels: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(state_dim, n_labels)
+
+    def loss(self, state: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        if labels.shape != (state.shape[0], self.linear.out_features):
+            raise ValueError(f'labels must be ({state.shape[0]}, {self.linear.out_features}), '
+                             f'got {tuple(labels.shape)}')
+        return F.mse_loss(self.linear(state), labels.to(state.dtype))
+
+
+def linear_probe_r2(states: torch.Tensor, labels: torch.Tensor, train_fraction: float = 0.75,
+                    ridge: float = 1e-3) -> torch.Tensor:
+    """Per label, R^2 on held-out rows of a ridge regression labels ~ [states, 1].
+
+    The first ``train_fraction`` of the rows fit, the rest are scored (pass them shuffled);
+    a constant label scores 0. Returns (n_labels,) float64."""
+    x = torch.cat([states.double(), torch.ones(len(states), 1, dtype=torch.float64)], dim=1)
+    y = labels.double()
+    n = int(round(train_fraction * len(x)))
+    if n < 2 or len(x) - n < 2:
+        raise ValueError(f'need at least 4 rows for a probe, got {len(x)}')
+    a = x[:n].t() @ x[:n] + ridge * torch.eye(x.shape[1], dtype=torch.float64)
+    w = torch.linalg.solve(a, x[:n].t() @ y[:n])
+    resid = ((x[n:] @ w - y[n:]) ** 2).sum(dim=0)
+    total = ((y[n:] - y[n:].mean(dim=0)) ** 2).sum(dim=0)
+    return torch.where(total > 1e-12, 1.0 - resid / total.clamp_min(1e-12), torch.zeros_like(total))
 
 
 def pretrain_step(encoder: StateEncoder, batch: torch.Tensor | dict, optimizer: torch.optim.Optimizer,
-                  head: TemporalContrastiveHead) -> dict[str, float]:
+                  head: TemporalContrastiveHead, label_head: StateLabelHead | None = None,
+                  label_weight: float = 0.0) -> dict[str, float]:
     """One optimisation step of the temporal InfoNCE objective.
 
     ``batch``: frames (B, P+2, 3, H, W) uint8 or float (P+1 context frames, then the next frame),
-    or a dict with key ``'frames'``. ``optimizer`` must hold the encoder's trainable parameters
-    *and* the head's. Returns the logs: loss, top1 (how often the true next frame wins), mean
-    positive / negative cosine, state_std (per-dimension spread of s_t: near 0 means collapse),
-    grad_norm.
+    or a dict with key ``'frames'`` (and ``'labels'`` (B, n) for ``label_head``). ``optimizer`` must
+    hold the encoder's trainable parameters *and* the heads'. With ``label_head`` and
+    ``label_weight`` > 0 the loss adds ``label_weight`` x the label MSE (logged as label_mse).
+    Returns the logs: loss, top1 (how often the true next frame wins), mean positive / negative
+    cosine, state_std (per-dimension spread of s_t: near 0 means collapse), grad_norm.
     """
     frames = batch['frames'] if isinstance(batch, dict) else batch
     encoder.train()
     head.train()
-    loss, logs = head.loss(encoder, frames)
+    use_labels = label_head is not None and label_weight > 0
+    if use_labels and (not isinstance(batch, dict) or 'labels' not in batch):
+        raise ValueError("a label_head needs batch['labels'] (B, n_labels)")
+    loss, logs, state = head.loss(encoder, frames, return_state=True)
+    if use_labels:
+        label_loss = label_head.loss(state, batch['labels'])
+        loss = loss + label_weight * label_loss
+        logs['label_mse'] = float(label_loss.detach())
+        logs['loss'] = float(loss.detach())
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     params = [p for group in optimizer.param_groups for p in group['params'] if p.grad is not None]

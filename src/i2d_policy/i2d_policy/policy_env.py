@@ -37,7 +37,9 @@ stack's own PID follower, as in the ROS graph): one policy step follows the plan
 FIRST dY as the reward's |dY| term. It renders only the frames it keeps (the last tick of a step).
 Its :meth:`SimPolicyEnv.get_state` / :meth:`SimPolicyEnv.set_state` snapshot the sub-envs as plain
 data (episode seeds and the plans executed so far) and restore them by replaying, which is what
-makes a resumed training run continue exactly.
+makes a resumed training run continue exactly. :meth:`SimPolicyEnv.driving_state` reads the
+simulator's ground truth for the current observations (:func:`driving_state_labels`): the
+targets of the state encoder's optional supervised pretraining, never a policy input.
 """
 from __future__ import annotations
 
@@ -54,8 +56,38 @@ from i2d_sim_bridge.metrics import EpisodeResult
 from i2d_sim_bridge.scenarios import get_scenario
 
 from .actions import DEFAULT_ACTION_SPACE, ActionSpace
+from .rule_planner import RulePlanner
 
-__all__ = ['PolicyEnv', 'SimEnvConfig', 'SimPolicyEnv', 'episode_schedule']
+__all__ = ['PolicyEnv', 'SimEnvConfig', 'SimPolicyEnv', 'episode_schedule', 'driving_state_labels',
+           'DRIVING_STATE_LABELS']
+
+DRIVING_STATE_LABELS = ('lane_offset', 'heading_error', 'room_left', 'room_ego', 'room_right',
+                        'left_lane_exists', 'right_lane_exists')
+"""Names of :func:`driving_state_labels`' columns."""
+
+ROOM_SCALE = 30.0
+"""Room ahead is clipped to [0, ROOM_SCALE] m and divided by it (beyond 30 m nothing is urgent at 7 km/h)."""
+
+_LANE_GEOMETRY = RulePlanner()
+
+
+def driving_state_labels(status: TickStatus, traffic: np.ndarray) -> np.ndarray:
+    """Ground truth of one state as 7 numbers of order 1 (names in ``DRIVING_STATE_LABELS``).
+
+    lane offset / lane width; heading error / 0.2 rad; the room ahead (bumper to bumper) in the
+    lane to the left, the ego's lane and the lane to the right, clipped to 30 m and divided by it
+    (0 where the lane does not exist, 1 when nothing is ahead); whether a left / right lane exists.
+    ``traffic``: (N, 5) poses in base_link (``DrivingEnv.traffic_in_base_link``). PRIVILEGED: what
+    a state encoder should be able to read from the frames; used only as pretraining targets.
+    """
+    width = float(status.lane_width)
+    rooms = _LANE_GEOMETRY.lane_rooms(status.lane_index, status.lane_count, width, status.lane_offset,
+                                      status.heading_error, traffic)
+    exists = np.isfinite(rooms) | np.isinf(rooms)
+    rooms = np.where(exists, np.clip(np.nan_to_num(rooms, nan=0.0, posinf=ROOM_SCALE), 0.0, ROOM_SCALE)
+                     / ROOM_SCALE, 0.0)
+    return np.array([status.lane_offset / width, status.heading_error / 0.2, *rooms,
+                     float(exists[0]), float(exists[2])], dtype=np.float32)
 
 
 class PolicyEnv(Protocol):
@@ -271,6 +303,12 @@ class SimPolicyEnv:
                 'end_reason': reasons}
         return (self._to_chw(obs), torch.from_numpy(reward), torch.from_numpy(terminated),
                 torch.from_numpy(truncated), info)
+
+    def driving_state(self) -> torch.Tensor:
+        """(N, 7) float32 :func:`driving_state_labels` of each sub-env's current observation
+        (PRIVILEGED ground truth, for encoder pretraining targets only)."""
+        return torch.from_numpy(np.stack([driving_state_labels(s.last_status, s.env.traffic_in_base_link())
+                                          for s in self._subs]))
 
     # -------------------------------------------------------------- snapshots
     def get_state(self) -> dict[str, Any]:

@@ -157,6 +157,38 @@ class RulePlanner:
         room = gap_ahead[is_ahead].min() if np.any(is_ahead) else math.inf
         return not bool(np.any(blocked)), float(room)
 
+    def _clean_traffic(self, traffic: Any, traffic_speed: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 5) poses that can be placed (finite, not the ego itself) and their 'slower' mask."""
+        tr = np.zeros((0, 5)) if traffic is None else np.asarray(traffic, dtype=np.float64)
+        if tr.size == 0:
+            tr = np.zeros((0, 5))
+        if tr.ndim != 2 or tr.shape[1] != 5:
+            raise ValueError(f'traffic must have shape (N, 5), got {tr.shape}')
+        finite = np.all(np.isfinite(tr), axis=1)
+        slower = np.ones(len(tr), dtype=bool)
+        if traffic_speed is not None:
+            sp = np.asarray(traffic_speed, dtype=np.float64).reshape(-1)
+            if sp.shape != (len(tr),):
+                raise ValueError(f'traffic_speed must have shape ({len(tr)},), got {sp.shape}')
+            slower = ~(sp >= self.cfg.ego_speed - self.cfg.speed_margin)  # NaN speed: slower
+        # A vehicle with a NaN pose cannot be placed; one centred on the ego is the ego itself.
+        keep = finite & ~(np.hypot(np.nan_to_num(tr[:, 0]), np.nan_to_num(tr[:, 1])) < 0.5)
+        return tr[keep], slower[keep]
+
+    def lane_rooms(self, lane_index: int, lane_count: int, lane_width: float, lane_offset: float,
+                   heading_error: float, traffic: Any = None, lanes: tuple[int, ...] = (1, 0, -1)) -> np.ndarray:
+        """Room ahead (bumper to bumper, m) in each relative lane k of ``lanes`` (+1 = the lane to the
+        left, 0 = the ego's, -1 = right): ``inf`` if nothing is ahead in it, NaN if the lane does not
+        exist. The same lane geometry as :meth:`plan` (arguments as there)."""
+        heading_error = min(max(float(heading_error), -MAX_HEADING_ERROR), MAX_HEADING_ERROR)
+        tr, _ = self._clean_traffic(traffic)
+        geo = self._lane_frame(tr, float(lane_offset), heading_error, float(lane_width))
+        out = np.full(len(lanes), np.nan)
+        for j, k in enumerate(lanes):
+            if 0 <= int(lane_index) - k < int(lane_count):
+                out[j] = self._lane_is_clear(k, geo, float(lane_width), 0.0, 0.0)[1]
+        return out
+
     # ------------------------------------------------------------------ plan
     def plan(self, lane_index: int, lane_count: int, lane_width: float, lane_offset: float,
              heading_error: float, traffic: Any = None,
@@ -184,21 +216,7 @@ class RulePlanner:
         # A car turned across the road (an episode about to end) still gets a plan back to the
         # lane rather than an exception: the lane geometry is taken at a bounded angle.
         heading_error = min(max(heading_error, -MAX_HEADING_ERROR), MAX_HEADING_ERROR)
-        tr = np.zeros((0, 5)) if traffic is None else np.asarray(traffic, dtype=np.float64)
-        if tr.size == 0:
-            tr = np.zeros((0, 5))
-        if tr.ndim != 2 or tr.shape[1] != 5:
-            raise ValueError(f'traffic must have shape (N, 5), got {tr.shape}')
-        finite = np.all(np.isfinite(tr), axis=1)
-        slower = np.ones(len(tr), dtype=bool)
-        if traffic_speed is not None:
-            sp = np.asarray(traffic_speed, dtype=np.float64).reshape(-1)
-            if sp.shape != (len(tr),):
-                raise ValueError(f'traffic_speed must have shape ({len(tr)},), got {sp.shape}')
-            slower = ~(sp >= self.cfg.ego_speed - self.cfg.speed_margin)  # NaN speed: slower
-        # A vehicle with a NaN pose cannot be placed; one centred on the ego is the ego itself.
-        keep = finite & ~(np.hypot(np.nan_to_num(tr[:, 0]), np.nan_to_num(tr[:, 1])) < 0.5)
-        tr, slower = tr[keep], slower[keep]
+        tr, slower = self._clean_traffic(traffic, traffic_speed)
         geo = self._lane_frame(tr, lane_offset, heading_error, lane_width)
 
         target, self.last_reason = self._choose_target(lane_index, lane_count, lane_width,

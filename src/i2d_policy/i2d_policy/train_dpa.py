@@ -73,9 +73,9 @@ from i2d_sim_bridge.metrics import EpisodeResult, summarize
 from .ddim import DiffusionConfig
 from .dpa import DiffusionPolicyActor, DPAConfig, config_diff, config_from_dict, config_to_dict
 from .efficientnet import EfficientNetConfig
-from .encoder_pretraining import (ContrastivePretrainConfig, TemporalContrastiveHead, freeze,
-                                  pretrain_step, trainable_parameters)
-from .policy_env import PolicyEnv, SimEnvConfig, SimPolicyEnv
+from .encoder_pretraining import (ContrastivePretrainConfig, StateLabelHead, TemporalContrastiveHead, freeze,
+                                  linear_probe_r2, pretrain_step, trainable_parameters)
+from .policy_env import DRIVING_STATE_LABELS, PolicyEnv, SimEnvConfig, SimPolicyEnv
 from .ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update
 from .state_encoder import StateEncoder, StateEncoderConfig
 from .unet1d import UNet1DConfig
@@ -112,6 +112,10 @@ class EncoderTrainingConfig:
     """Pretraining: Adam learning rate."""
     contrastive: ContrastivePretrainConfig = field(default_factory=ContrastivePretrainConfig)
     """Pretraining: the InfoNCE head and temperature."""
+    state_labels: float = 0.0
+    """Pretraining: weight of the supervised driving-state term (a linear head on s_t regresses the
+    simulator's lane offset, heading error and room ahead per lane, policy_env.driving_state_labels;
+    PRIVILEGED, used only to shape the encoder before RL); 0 = InfoNCE alone."""
 
     def __post_init__(self) -> None:
         if self.freeze not in ENCODER_FREEZE:
@@ -462,8 +466,10 @@ def evaluate(actor: DiffusionPolicyActor, env_cfg: SimEnvConfig, episodes: int, 
 
 
 # ----------------------------------------------------------------------------- encoder warm-up
-def warmup_clips(actor: DiffusionPolicyActor, cfg: TrainConfig, device: torch.device) -> torch.Tensor:
-    """Clips (M, P+2, 3, h, w) uint8 of the initial policy's rollouts: P+1 context frames and the next one.
+def warmup_clips(actor: DiffusionPolicyActor, cfg: TrainConfig,
+                 device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Clips (M, P+2, 3, h, w) uint8 of the initial policy's rollouts (P+1 context frames and the
+    next one) and the driving-state labels (M, 7) of each context's last frame.
 
     Played on an episode schedule of its own (rank 10000), apart from the training episodes.
     """
@@ -471,10 +477,11 @@ def warmup_clips(actor: DiffusionPolicyActor, cfg: TrainConfig, device: torch.de
     env = SimPolicyEnv(run.n_envs, config=cfg.env, context_length=p, action_space=actor.action_space,
                        rank=10_000)
     gen = torch.Generator(device=device).manual_seed(run.seed + 777)
-    clips = []
+    clips, labels = [], []
     obs = env.reset(run.seed + 777)
     actor.eval()
     for _ in range(max(1, cfg.encoder.warmup_env_steps // run.n_envs)):
+        labels.append(env.driving_state())   # ground truth of obs's last frame (pretraining targets)
         plan = actor.predict_action(frames=obs, generator=gen, eta=actor.cfg.diffusion.eta)
         nxt, _, term, trunc, info = env.step(plan['bins'].cpu())
         done = (term | trunc)[:, None, None, None]
@@ -482,7 +489,7 @@ def warmup_clips(actor: DiffusionPolicyActor, cfg: TrainConfig, device: torch.de
         clips.append(torch.cat([obs, last[:, None]], dim=1))              # (N, P+2, 3, h, w)
         obs = nxt
     env.close()
-    return torch.cat(clips)
+    return torch.cat(clips), torch.cat(labels)
 
 
 def calibrate_batchnorm(encoder: StateEncoder, frames: torch.Tensor, batch_size: int = 256) -> None:
@@ -506,27 +513,52 @@ def calibrate_batchnorm(encoder: StateEncoder, frames: torch.Tensor, batch_size:
 
 def prepare_encoder(actor: DiffusionPolicyActor, cfg: TrainConfig, device: torch.device,
                     log=print) -> dict[str, float]:
-    """Before RL: BatchNorm calibration and/or temporal InfoNCE pretraining on warm-up clips."""
+    """Before RL: BatchNorm calibration and/or pretraining (temporal InfoNCE, plus the driving-state
+    term when ``encoder.state_labels`` > 0) on warm-up clips, with a linear probe of s_t before and after."""
     ec, run = cfg.encoder, cfg.run
     if not (ec.calibrate_bn or ec.pretrain):
         return {}
     t0 = time.perf_counter()
-    data = warmup_clips(actor, cfg, device)
+    data, labels = warmup_clips(actor, cfg, device)
     logs: dict[str, float] = {'clips': float(len(data)), 'collect_s': time.perf_counter() - t0}
     if ec.calibrate_bn:
         calibrate_batchnorm(actor.encoder, data.flatten(0, 1))
+    # a fixed shuffle: the probe fits on 3/4 of the warm-up states and scores the last quarter,
+    # which pretraining never sees (so the "after" R^2 is measured on held-out states)
+    probe_order = torch.randperm(len(data), generator=torch.Generator().manual_seed(run.seed + 779))
+    train_rows = probe_order[:int(round(0.75 * len(data)))]
+
+    def probe(tag: str) -> None:
+        actor.eval()
+        with torch.no_grad():
+            states = torch.cat([actor.encoder(chunk[:, :-1].to(device)).cpu()
+                                for chunk in data[probe_order].split(256)])
+        r2 = linear_probe_r2(states, labels[probe_order])
+        logs.update({f'probe_r2_{tag}_{n}': float(v) for n, v in zip(DRIVING_STATE_LABELS, r2)})
+        log(f'[pretrain] linear probe R^2 of s_t {tag}: ' + ', '.join(
+            f'{n} {float(v):.2f}' for n, v in zip(DRIVING_STATE_LABELS, r2)))
+
     if ec.pretrain:
+        probe('before')
         head = TemporalContrastiveHead.for_encoder(actor.encoder, ec.contrastive).to(device)
-        opt = torch.optim.Adam(trainable_parameters(actor.encoder) + list(head.parameters()), lr=ec.pretrain_lr)
+        label_head = StateLabelHead(actor.encoder.cfg.state_dim, labels.shape[1]).to(device)
+        params = trainable_parameters(actor.encoder) + list(head.parameters())
+        if ec.state_labels > 0:
+            params += list(label_head.parameters())
+        opt = torch.optim.Adam(params, lr=ec.pretrain_lr)
         gen = torch.Generator().manual_seed(run.seed + 778)
         step_logs: dict[str, float] = {}
         for step in range(ec.pretrain_steps):
-            idx = torch.randperm(len(data), generator=gen)[:min(ec.pretrain_batch, len(data))]
-            step_logs = pretrain_step(actor.encoder, data[idx].to(device), opt, head)
+            pick = torch.randperm(len(train_rows), generator=gen)[:min(ec.pretrain_batch, len(train_rows))]
+            idx = train_rows[pick]
+            batch = {'frames': data[idx].to(device), 'labels': labels[idx].to(device)}
+            step_logs = pretrain_step(actor.encoder, batch, opt, head, label_head, ec.state_labels)
             if step % 50 == 0 or step == ec.pretrain_steps - 1:
                 log(f'[pretrain] step {step:4d} loss {step_logs["loss"]:.3f} top1 {step_logs["top1"]:.2f} '
-                    f'state_std {step_logs["state_std"]:.3f}')
+                    f'state_std {step_logs["state_std"]:.3f}'
+                    + (f' label_mse {step_logs["label_mse"]:.4f}' if 'label_mse' in step_logs else ''))
         logs.update({f'pretrain_{k}': v for k, v in step_logs.items()})
+        probe('after')
     actor.eval()
     with torch.no_grad():
         s = actor.encoder(data[:256, :-1].to(device))
