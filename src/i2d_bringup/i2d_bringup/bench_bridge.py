@@ -4,6 +4,9 @@ Both sides do the same work per tick at the default camera size: step the simula
 camera, run the PID follower, and plan with the rule-based planner on every policy step. The bare
 side calls the cores in one loop; the ROS side runs sim_bridge, rule_planner and pid_follower as
 separate processes in lockstep. One run measures both, so the ratio is taken under the same load.
+The bridge sends only topics somebody reads: in this graph not the camera (the rule planner does
+not look at it); ``--camera`` adds, per round, the same graph with a camera subscriber, so every
+frame and its camera_info are converted and sent as in the DPA graph.
 
     python -m i2d_bringup.bench_bridge [--scenario day_straight] [--seconds 20] [--write FILE]
 
@@ -56,8 +59,12 @@ def bare_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float
     return ticks / (time.perf_counter() - t0), ticks
 
 
-def ros_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float, int, int]:
-    """Ticks/s of the lockstep ROS graph (separate processes), measured on sim/status."""
+def ros_throughput(scenario: str, seconds: float, seed: int = 0, camera: bool = False) -> tuple[float, int, int]:
+    """Ticks/s of the lockstep ROS graph (separate processes), measured on sim/status.
+
+    ``camera``: the benchmark also subscribes to ``camera/image_raw`` and ``camera/camera_info``,
+    so the bridge converts and sends every frame (the bridge skips topics nobody reads; the DPA
+    graph reads the camera, the rule-planner graph does not)."""
     import tempfile
 
     import rclpy
@@ -78,10 +85,18 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float,
     statuses = []
     client.create_subscription(StepStatus, 'sim/status',
                                lambda m: statuses.append((m.episode, m.lockstep_timeouts)), 100)
+    pairs = [('cmd', 'sim_bridge'), ('plan', 'sim_bridge'), ('plan', 'pid_follower'),
+             ('odom', 'pid_follower'), ('sim/status', 'pid_follower'),
+             ('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')]
+    frames = []
+    if camera:
+        from sensor_msgs.msg import CameraInfo, Image
+
+        client.create_subscription(Image, 'camera/image_raw', lambda m: frames.append(m.header.stamp), 100)
+        client.create_subscription(CameraInfo, 'camera/camera_info', lambda m: None, 100)
+        pairs += [('camera/image_raw', 'drive'), ('camera/camera_info', 'drive')]
     try:
-        client.wait_connected([('cmd', 'sim_bridge'), ('plan', 'sim_bridge'), ('plan', 'pid_follower'),
-                               ('odom', 'pid_follower'), ('sim/status', 'pid_follower'),
-                               ('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')], 30.0)
+        client.wait_connected(pairs, 30.0)
         client.reset(scenario, seed)
         while len(statuses) < 20:  # warm up
             client._spin(0.01)
@@ -91,6 +106,8 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float,
             client._spin(0.01)
         elapsed = time.perf_counter() - t0
         ticks = len(statuses) - n0
+        if camera and not frames:
+            raise RuntimeError('camera subscriber received no frames')
         per_episode: dict[int, int] = {}
         for episode, count in statuses:
             per_episode[episode] = max(count, per_episode.get(episode, 0))
@@ -108,17 +125,25 @@ def main(argv=None) -> int:
     p.add_argument('--seconds', type=float, default=10.0, help='measuring time per side and round')
     p.add_argument('--rounds', type=int, default=3, help='alternating bare/ROS rounds')
     p.add_argument('--write', type=Path, default=None, help='append the result (markdown) to this file')
+    p.add_argument('--camera', action='store_true',
+                   help='also measure the graph with a camera subscriber (every frame sent) in each round')
     args = p.parse_args(argv)
-    ratios, ros_rates, bare_rates = [], [], []
+    ratios, ros_rates, bare_rates, cam_ratios = [], [], [], []
     for r in range(args.rounds):
         bare, bare_ticks = bare_throughput(args.scenario, args.seconds, seed=r)
         ros, ros_ticks, timeouts = ros_throughput(args.scenario, args.seconds, seed=r)
         ratios.append(ros / bare)
         ros_rates.append(ros)
         bare_rates.append(bare)
-        print(f'round {r + 1}: bare {bare:6.1f} ticks/s, ROS {ros:6.1f} ticks/s '
-              f'(lockstep timeouts {timeouts}), ratio {ros / bare:.2f}, '
-              f'load {open("/proc/loadavg").read().split()[0]}', flush=True)
+        line = (f'round {r + 1}: bare {bare:6.1f} ticks/s, ROS {ros:6.1f} ticks/s '
+                f'(lockstep timeouts {timeouts}), ratio {ros / bare:.2f}')
+        if args.camera:
+            cam, _, cam_timeouts = ros_throughput(args.scenario, args.seconds, seed=r, camera=True)
+            cam_ratios.append(cam / bare)
+            line += f'; with a camera reader {cam:6.1f} ticks/s (timeouts {cam_timeouts}), ratio {cam / bare:.2f}'
+        print(line + f', load {open("/proc/loadavg").read().split()[0]}', flush=True)
+    if cam_ratios:
+        print(f'median ratio with a camera reader: {statistics.median(cam_ratios):5.2f}')
     ratio = statistics.median(ratios)
     ros = statistics.median(ros_rates)
     bare = statistics.median(bare_rates)
@@ -129,7 +154,10 @@ def main(argv=None) -> int:
         line = (f'| {_dt.date.today()} | {platform.machine()}, {os.cpu_count()} cores, load '
                 f'{open("/proc/loadavg").read().split()[0]} | {args.scenario} | {bare:.1f} | {ros:.1f} | '
                 f'{ratio:.2f} ({", ".join(f"{x:.2f}" for x in ratios)}) | {rtf:.2f}x | '
-                f'`python -m i2d_bringup.bench_bridge --seconds {args.seconds:g} --rounds {args.rounds}` |\n')
+                f'`python -m i2d_bringup.bench_bridge --seconds {args.seconds:g} --rounds {args.rounds}'
+                f'{" --camera" if args.camera else ""}` |'
+                + (f' with a camera reader: ratio {statistics.median(cam_ratios):.2f} '
+                   f'({", ".join(f"{x:.2f}" for x in cam_ratios)}) |' if cam_ratios else '') + '\n')
         with open(args.write, 'a') as f:
             f.write(line)
     return 0
