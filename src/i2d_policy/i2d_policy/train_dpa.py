@@ -73,6 +73,7 @@ from i2d_sim_bridge.metrics import EpisodeResult, summarize
 from .ddim import DiffusionConfig
 from .dpa import DiffusionPolicyActor, DPAConfig, config_diff, config_from_dict, config_to_dict
 from .efficientnet import EfficientNetConfig
+from .evaluate_policy import dpa_plan, run_episodes
 from .encoder_pretraining import (ContrastivePretrainConfig, StateLabelHead, TemporalContrastiveHead, freeze,
                                   linear_probe_r2, pretrain_step, trainable_parameters)
 from .policy_env import DRIVING_STATE_LABELS, PolicyEnv, SimEnvConfig, SimPolicyEnv
@@ -438,31 +439,16 @@ def evaluate(actor: DiffusionPolicyActor, env_cfg: SimEnvConfig, episodes: int, 
              n_envs: int = 8, eta: float = 0.0) -> list[EpisodeResult]:
     """Run the policy (deterministic DDIM, eta = 0) for ``episodes`` episodes -> their EpisodeResults.
 
-    The episodes are fixed by ``seed``: sub-env i plays episodes 0, 1, ... of its schedule until
-    the episodes are shared out (i gets ``episodes // n_envs``, the first ``episodes % n_envs``
-    one more), so short and long episodes count alike and two policies see the same starts. The
-    initial noise of the sampler is seeded by ``seed`` too.
+    The episodes are fixed by ``seed`` (:func:`i2d_policy.evaluate_policy.run_episodes`: the same
+    starts for every policy); the initial noise of the sampler is seeded by ``seed`` too.
     """
-    n_envs = max(1, min(n_envs, episodes))
-    quota = [episodes // n_envs + (1 if i < episodes % n_envs else 0) for i in range(n_envs)]
-    results: list[list[EpisodeResult]] = [[] for _ in range(n_envs)]
-    gen = torch.Generator(device=actor.device).manual_seed(int(seed))
     was_training = actor.training
     actor.eval()
-    env = SimPolicyEnv(n_envs, config=env_cfg, context_length=actor.cfg.encoder.context_length,
-                       action_space=actor.action_space, rank=0)
     try:
-        obs = env.reset(seed)
-        while any(len(r) < q for r, q in zip(results, quota)):
-            plan = actor.predict_action(frames=obs, generator=gen, eta=eta)
-            obs, _, _, _, info = env.step(plan['bins'].cpu())
-            for i, ep in enumerate(info['episode']):
-                if ep is not None and len(results[i]) < quota[i]:
-                    results[i].append(ep)
+        return run_episodes(dpa_plan(actor, eta, seed), env_cfg, episodes, seed, n_envs,
+                            context_length=actor.cfg.encoder.context_length, action_space=actor.action_space)
     finally:
-        env.close()
         actor.train(was_training)
-    return [ep for r in results for ep in r]
 
 
 # ----------------------------------------------------------------------------- encoder warm-up
