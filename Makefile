@@ -1,7 +1,7 @@
 # The two commands of the README. Both set everything up first (idempotent, fast when done).
 .PHONY: setup run test bench clean
 
-SCENARIO ?= noon_curves
+SCENARIO ?= day_straight
 EPISODES ?= 1
 
 setup:

@@ -278,9 +278,11 @@ def test_executable_exits_nonzero_naming_the_missing_checkpoint(tmp_path):
 def test_drive_starts_dpa_policy_with_planner_dpa(tmp_path):
     from i2d_bringup.drive import expected_subscriptions, parse_args, stack_specs
 
-    args = parse_args(['--planner', 'dpa', '--random-init', '--camera-size', '96', '64'])
+    args = parse_args(['--planner', 'dpa', '--random-init', '--camera-size', '96', '64', '--eta', '0.5',
+                       '--seed', '7'])
     spec = next(s for s in stack_specs(args) if s.name == 'dpa_policy')
     assert spec.parameters['allow_random_init'] is True and spec.parameters['replan_mode'] == 'status'
+    assert spec.parameters['eta'] == 0.5 and spec.parameters['seed'] == 7
     assert (spec.parameters['image_width'], spec.parameters['image_height']) == (96, 64)
     pairs = expected_subscriptions(args)
     assert ('camera/image_raw', 'dpa_policy') in pairs and ('sim/status', 'dpa_policy') in pairs
@@ -289,13 +291,33 @@ def test_drive_starts_dpa_policy_with_planner_dpa(tmp_path):
 
     ckpt = tmp_path / 'c.pt'
     ckpt.write_bytes(b'x')
-    spec = next(s for s in stack_specs(parse_args(['--planner', 'dpa', '--checkpoint', str(ckpt)]))
+    spec = next(s for s in stack_specs(parse_args(['--planner', 'dpa', '--checkpoint', str(ckpt),
+                                                   '--camera-size', '64', '64']))
                 if s.name == 'dpa_policy')
     assert spec.parameters['checkpoint'] == str(ckpt.resolve()) and 'allow_random_init' not in spec.parameters
-
-    default = parse_args([])
-    assert default.planner == 'rule' and ('sim/traffic', 'rule_planner') in expected_subscriptions(default)
-    for bad in (['--planner', 'dpa'], ['--planner', 'dpa', '--random-init', '--checkpoint', str(ckpt)],
-                ['--random-init'], ['--planner', 'dpa', '--checkpoint', str(tmp_path / 'none.pt')]):
+    with pytest.raises(SystemExit):  # without --camera-size the size is read from the (garbage) checkpoint
+        parse_args(['--checkpoint', str(ckpt)])
+    default = parse_args(['--planner', 'rule'])
+    assert ('sim/traffic', 'rule_planner') in expected_subscriptions(default)
+    for bad in (['--planner', 'dpa', '--random-init', '--checkpoint', str(ckpt)],
+                ['--planner', 'rule', '--random-init'], ['--planner', 'dpa', '--checkpoint', str(tmp_path / 'none.pt')],
+                ['--planner', 'rule', '--eta', '1'], ['--random-init', '--eta', '2']):
         with pytest.raises(SystemExit):
             parse_args(bad)
+
+
+def test_drive_defaults_to_the_shipped_dpa_checkpoint_at_its_frame_size(tmp_path):
+    from i2d_bringup.drive import checkpoint_image_size, parse_args, shipped_checkpoint, stack_specs
+    from i2d_policy.dpa import DiffusionPolicyActor
+
+    shipped = shipped_checkpoint()
+    assert shipped.is_file(), f'{shipped} is not installed (setup.py data_files)'
+    args = parse_args([])
+    assert args.planner == 'dpa' and args.checkpoint == shipped
+    actor = DiffusionPolicyActor.from_checkpoint(shipped)  # weights_only load, config matches
+    h, w = actor.cfg.encoder.image_size
+    assert tuple(args.camera_size) == (w, h) == checkpoint_image_size(shipped)
+    specs = {s.name: s for s in stack_specs(args)}
+    assert (specs['sim_bridge'].parameters['camera_width'], specs['sim_bridge'].parameters['camera_height']) == (w, h)
+    assert specs['dpa_policy'].parameters['checkpoint'] == str(shipped.resolve())
+

@@ -1,15 +1,20 @@
 """``drive``: start the stack as separate processes, drive N episodes, print the metrics.
 
-The README's main job. It starts ``sim_bridge``, a planner (``rule_planner``, the default until
-a trained DPA checkpoint ships, or ``dpa_policy`` with ``--planner dpa``), ``pid_follower`` and
+The README's main job. It starts ``sim_bridge``, a planner (``dpa_policy``, the diffusion policy
+actor, by default with the checkpoint that ships in ``i2d_policy``'s share folder, or the
+privileged ``rule_planner`` with ``--planner rule``), ``pid_follower`` and
 optionally ``bag_recorder`` with the loopback DDS settings on their own
 ``ROS_DOMAIN_ID``, waits until the graph is connected, then for each episode calls ``sim/reset``
 and follows ``sim/status`` until the episode ends. A node that dies is reported with its output and
 the script exits non-zero; Ctrl-C shuts everything down cleanly.
 
     drive --scenario day_straight --episodes 2 --seed 0 --record runs/bags/demo
-    drive --planner dpa --checkpoint runs/dpa/latest.pt --scenario test_traffic
-    drive --planner dpa --random-init            # wiring smoke test: an untrained actor
+    drive --planner rule --scenario noon_curves  # the privileged rule-based planner
+    drive --checkpoint runs/dpa/demo/checkpoint.pt --scenario test_traffic
+    drive --random-init                         # wiring smoke test: an untrained actor
+
+With ``--planner dpa`` the bridge's camera is set to the frame size the checkpoint was trained
+on (``--camera-size`` overrides it; a mismatch then fails at the planner's start).
 
 Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` and ``<run-dir>/trajectories.png``
 keep them.
@@ -27,8 +32,35 @@ from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
 
 from .processes import NodeDied, NodeSpec, Stack
 
-PLANNERS = ('rule', 'dpa')
-"""--planner choices; 'rule' stays the default until a trained DPA checkpoint ships."""
+PLANNERS = ('dpa', 'rule')
+"""--planner choices, the default first."""
+
+SHIPPED_CHECKPOINT = ('i2d_policy', 'models/dpa_default.pt')
+"""(package, path in its share folder) of the DPA checkpoint ``--planner dpa`` uses by default
+(src/i2d_policy/models/README.md says how it was trained and what it scores)."""
+
+
+def shipped_checkpoint() -> Path:
+    """Where the installed workspace keeps the shipped DPA checkpoint (it may be missing)."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+    pkg, rel = SHIPPED_CHECKPOINT
+    try:
+        return Path(get_package_share_directory(pkg)) / rel
+    except PackageNotFoundError:
+        return Path('install') / pkg / 'share' / pkg / rel
+
+
+def checkpoint_image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of the frames a DPA checkpoint was trained on (ValueError if unreadable)."""
+    from i2d_policy.dpa import DiffusionPolicyActor
+
+    cfg = DiffusionPolicyActor.read_checkpoint(path)['config']
+    try:
+        h, w = cfg['encoder']['image_size']
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f'{path}: no encoder.image_size in its config') from exc
+    return int(w), int(h)
 
 DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status',
                          'sim/traffic', 'plan', 'cmd')
@@ -41,12 +73,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--episodes', type=int, default=1, help='episodes to drive')
     p.add_argument('--seed', type=int, default=0, help='seed of the first episode (+1 per episode)')
     p.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
-    p.add_argument('--planner', choices=PLANNERS, default='rule',
-                   help="'rule': the privileged rule-based planner (reads ground truth); "
-                        "'dpa': the diffusion policy actor on camera frames (needs --checkpoint "
-                        'or --random-init)')
+    p.add_argument('--planner', choices=PLANNERS, default=PLANNERS[0],
+                   help="'dpa': the diffusion policy actor on camera frames; "
+                        "'rule': the privileged rule-based planner (reads ground truth)")
     p.add_argument('--checkpoint', type=Path, default=None,
-                   help='--planner dpa: the DPA checkpoint (DiffusionPolicyActor.save)')
+                   help='--planner dpa: the DPA checkpoint (DiffusionPolicyActor.save); default: the '
+                        'shipped one, share/i2d_policy/models/dpa_default.pt')
+    p.add_argument('--eta', type=float, default=0.0,
+                   help='--planner dpa: DDIM eta, 0 = deterministic plans, up to 1 = stochastic '
+                        '(exploration, e.g. to record world-model data)')
     p.add_argument('--random-init', action='store_true',
                    help='--planner dpa: no checkpoint, an untrained random-init actor (smoke tests)')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
@@ -61,19 +96,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
     p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
     args = p.parse_args(argv)
-    if args.planner == 'dpa' and (args.checkpoint is None) == (not args.random_init):
-        p.error('--planner dpa needs exactly one of --checkpoint PATH or --random-init')
-    if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init):
-        p.error('--checkpoint and --random-init apply to --planner dpa only')
-    if args.checkpoint is not None and not args.checkpoint.is_file():
-        p.error(f'--checkpoint {args.checkpoint}: no such file')
+    if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init or args.eta != 0.0):
+        p.error('--checkpoint, --random-init and --eta apply to --planner dpa only')
+    if not 0.0 <= args.eta <= 1.0:
+        p.error(f'--eta must be in [0, 1], got {args.eta}')
+    if args.checkpoint is not None and args.random_init:
+        p.error('give --checkpoint PATH or --random-init, not both')
+    if args.planner == 'dpa' and not args.random_init:
+        if args.checkpoint is None:
+            args.checkpoint = shipped_checkpoint()
+            if not args.checkpoint.is_file():
+                p.error(f'the shipped DPA checkpoint {args.checkpoint} is missing (run `make setup`, '
+                        'or give --checkpoint PATH, --random-init or --planner rule)')
+        elif not args.checkpoint.is_file():
+            p.error(f'--checkpoint {args.checkpoint}: no such file')
+        if args.camera_size is None:
+            try:
+                args.camera_size = list(checkpoint_image_size(args.checkpoint))
+            except ValueError as exc:
+                p.error(f'--checkpoint: {exc}')
     return args
 
 
 def planner_spec(args) -> NodeSpec:
     """The planner node of ``--planner``."""
     if args.planner == 'dpa':
-        params: dict[str, object] = {'use_sim_time': True, 'replan_mode': 'status'}
+        params: dict[str, object] = {'use_sim_time': True, 'replan_mode': 'status', 'eta': float(args.eta),
+                                     'seed': int(args.seed)}
         if args.checkpoint is not None:
             params['checkpoint'] = str(Path(args.checkpoint).resolve())
         else:
