@@ -179,3 +179,37 @@ def test_runtime_failure_is_answered_not_fatal(rig, monkeypatch):
     assert not resp.success and 'internal error' in resp.message and 'simulated' in resp.message
     monkeypatch.setattr(node.server, 'imagine_arrays', real)
     assert _call(rig, _request()).success
+
+
+def test_precision_fp32_is_exact_and_bf16_close():
+    import torch
+
+    from i2d_world_model.diffdreamer_node import ImagineServer, ServerConfig, WorldModelSetupError
+    from i2d_world_model.world_model import DiffDreamer
+
+    torch.manual_seed(0)
+    common = dict(allow_random_init=True, preset='tiny', device='cpu', warmup=0, threads=1)
+    fp32 = ImagineServer(ServerConfig(precision='fp32', **common))
+    bf16 = ImagineServer(ServerConfig(precision='bf16', **common))
+    assert (fp32.precision, bf16.precision) == ('fp32', 'bf16')
+    bf16.model.load_state_dict(fp32.model.state_dict())
+    rng = np.random.default_rng(0)
+    ctx = rng.integers(0, 256, (1, CFG.context_frames, 3, H, W), dtype=np.uint8)
+    traj = np.stack([np.arange(1, CFG.horizon + 1), np.zeros(CFG.horizon)], 1).astype(np.float32)[None]
+    f32, r32 = fp32.imagine_arrays(ctx, traj, seed=4)
+    ref = DiffDreamer.imagine(fp32.model, torch.from_numpy(ctx), torch.from_numpy(traj), seed=4)
+    assert np.array_equal(f32, ref['frames'][0].permute(0, 2, 3, 1).numpy())
+    f16, r16 = bf16.imagine_arrays(ctx, traj, seed=4)
+    assert f16.dtype == np.uint8 and r16.dtype == np.float32 and f16.shape == f32.shape
+    assert np.abs(f16.astype(float) - f32.astype(float)).mean() < 8.0   # a few of 255 levels at most
+    with pytest.raises(WorldModelSetupError, match='precision'):
+        ImagineServer(ServerConfig(precision='half', **common))
+
+
+def test_precision_auto_follows_the_cpu():
+    import torch
+
+    from i2d_common.device import cpu_supports_bf16, resolve_precision
+
+    assert resolve_precision('auto', torch.device('cpu')) == ('bf16' if cpu_supports_bf16() else 'fp32')
+    assert resolve_precision('fp32', torch.device('cpu')) == 'fp32'

@@ -25,3 +25,33 @@ def resolve_device(name: str | None, error: type[Exception] = ValueError):
     if device.type not in ('cpu', 'cuda'):
         raise error(f"device {name!r}: only 'cpu' and 'cuda' are supported")
     return device
+
+
+def cpu_supports_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX or AVX512-BF16 in /proc/cpuinfo's flags).
+
+    Without them torch emulates bf16 on the CPU, which is slower than float32."""
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('flags'):
+                    flags = set(line.split(':', 1)[1].split())
+                    return bool(flags & {'amx_bf16', 'avx512_bf16'})
+    except OSError:
+        return False
+    return False
+
+
+def resolve_precision(name: str, device, error: type[Exception] = ValueError) -> str:
+    """'auto' -> 'bf16' where ``device`` computes it natively (CUDA with bf16, or a CPU with
+    :func:`cpu_supports_bf16`), else 'fp32'; 'fp32' and 'bf16' as given; anything else raises ``error``."""
+    import torch
+
+    name = (name or 'auto').strip()
+    if name not in ('auto', 'fp32', 'bf16'):
+        raise error(f"precision must be 'auto', 'fp32' or 'bf16', got {name!r}")
+    if name != 'auto':
+        return name
+    if device.type == 'cuda':
+        return 'bf16' if torch.cuda.is_bf16_supported() else 'fp32'
+    return 'bf16' if cpu_supports_bf16() else 'fp32'

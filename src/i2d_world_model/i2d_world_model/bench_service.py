@@ -63,16 +63,23 @@ def _inputs(cfg: C.WorldModelConfig, b: int, seed: int = 0):
     return ctx, traj
 
 
-def bench_core(model: DiffDreamer, repeats: int, batches: list[int]) -> dict:
+def _autocast(precision: str):
+    """The imagine precision of the node (diffdreamer_node.ImagineServer): bf16 = autocast."""
+    return torch.autocast('cpu', dtype=torch.bfloat16, enabled=precision == 'bf16')
+
+
+def bench_core(model: DiffDreamer, repeats: int, batches: list[int], precision: str = 'fp32') -> dict:
     cfg = model.config
     out = {'throughput': {}}
     for b in batches:
         ctx, traj = _inputs(cfg, b)
-        model.imagine(ctx, traj, seed=0)
+        with _autocast(precision):
+            model.imagine(ctx, traj, seed=0)
         ts = []
         for i in range(max(2, min(5, repeats // 4))):
             t = time.perf_counter()
-            model.imagine(ctx, traj, seed=i)
+            with _autocast(precision):
+                model.imagine(ctx, traj, seed=i)
             ts.append(time.perf_counter() - t)
         med = float(np.median(ts))
         out['throughput'][b] = {'ms': med * 1e3, 'steps_per_s': b * cfg.horizon / med, 'imagines_per_s': b / med}
@@ -105,7 +112,7 @@ def bench_train(model: DiffDreamer, batch: int, repeats: int) -> dict:
             'rss_after_train': _maxrss_mib()}
 
 
-def bench_service(preset: str, threads: int, repeats: int) -> dict:
+def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp32') -> dict:
     """Round trips of one imagine request through world_model/imagine (in-process node + client)."""
     from i2d_common.dds import apply_to_process, free_domain_id
     apply_to_process(free_domain_id())
@@ -128,7 +135,8 @@ def bench_service(preset: str, threads: int, repeats: int) -> dict:
     try:
         node = DiffDreamerNode(context=ctx, parameter_overrides=[
             Parameter('allow_random_init', value=True), Parameter('preset', value=preset),
-            Parameter('threads', value=threads), Parameter('warmup', value=1), Parameter('log_period', value=3600.0)])
+            Parameter('threads', value=threads), Parameter('warmup', value=1), Parameter('log_period', value=3600.0),
+            Parameter('precision', value=precision)])
         cfg = node.server.model.config
         peer = Node('bench_client', context=ctx)
         client = peer.create_client(ImagineFutures, SERVICE)
@@ -164,7 +172,8 @@ def bench_service(preset: str, threads: int, repeats: int) -> dict:
         call(0)
         model = node.server.model
         c_ctx, c_traj = _inputs(cfg, 1)
-        model.imagine(c_ctx, c_traj, seed=0)
+        with _autocast(precision):
+            model.imagine(c_ctx, c_traj, seed=0)
         ts, inner, core = [], [], []
         for i in range(repeats):  # interleaved, so service and in-core see the same machine load
             s0 = node.server.total_s
@@ -173,7 +182,8 @@ def bench_service(preset: str, threads: int, repeats: int) -> dict:
             ts.append(time.perf_counter() - t)
             inner.append(node.server.total_s - s0)
             t = time.perf_counter()
-            model.imagine(c_ctx, c_traj, seed=i + 1)
+            with _autocast(precision):
+                model.imagine(c_ctx, c_traj, seed=i + 1)
             core.append(time.perf_counter() - t)
         return {'service': _pct(ts), 'handler': _pct(inner), 'core_b1': _pct(core), 'horizon': cfg.horizon,
                 'context_frames': cfg.context_frames, 'size': f'{cfg.image_width}x{cfg.image_height}',
@@ -200,7 +210,8 @@ def report(res: dict, args, command: str) -> str:
         f'Machine: `uname -m` = {res["arch"]}, `nproc` = {res["nproc"]}, torch {torch.__version__}, '
         f'{args.threads} torch threads, preset `{args.preset}` ({res["params"] / 1e6:.2f} M parameters, '
         f'{res["service"]["size"]}, P+1 = {res["service"]["context_frames"]}, H = {res["service"]["horizon"]}, '
-        f'{res["sampler_steps"]} Euler steps), random weights (cost does not depend on them).',
+        f'{res["sampler_steps"]} Euler steps), imagine precision **{res["precision"]}** (training: fp32), '
+        'random weights (cost does not depend on them).',
         f'`/proc/loadavg` before: `{res["load_before"]}`, after: `{res["load_after"]}`. The machine\'s cores are '
         'shared with other engineers\' training jobs, so these numbers include contention; the min is the '
         'least-contended run.',
@@ -247,17 +258,21 @@ def main(argv=None) -> int:
     ap.add_argument('--train-repeats', type=int, default=4)
     ap.add_argument('--out', default='', help='markdown report to write (default: print only)')
     ap.add_argument('--append', action='store_true', help='append to --out as a further section instead of replacing it')
+    ap.add_argument('--precision', default='auto', choices=('auto', 'fp32', 'bf16'),
+                    help="imagine precision, as the node's parameter (auto: bf16 where the CPU has it)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     tracemalloc.start()
     res = {'date': dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC'), 'arch': platform.machine(),
            'nproc': os.cpu_count(), 'load_before': _loadavg()}
-    res['service'] = bench_service(args.preset, args.threads, args.repeats)
+    from i2d_common.device import resolve_precision
+    res['precision'] = resolve_precision(args.precision, torch.device('cpu'))
+    res['service'] = bench_service(args.preset, args.threads, args.repeats, res['precision'])
     torch.manual_seed(0)
     model = DiffDreamer(C.PRESETS[args.preset]()).eval()
     res['params'] = sum(p.numel() for p in model.parameters())
     res['sampler_steps'] = model.config.edm.n_sampling_steps
-    res['core'] = bench_core(model, args.repeats, [int(b) for b in args.batches.split(',')])
+    res['core'] = bench_core(model, args.repeats, [int(b) for b in args.batches.split(',')], res['precision'])
     res['train'] = bench_train(model, args.train_batch, args.train_repeats)
     res['tracemalloc_peak_mib'] = tracemalloc.get_traced_memory()[1] / 2 ** 20
     res['load_after'] = _loadavg()

@@ -42,7 +42,7 @@ import torch
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
-from i2d_common.device import resolve_device as _resolve_device
+from i2d_common.device import resolve_device as _resolve_device, resolve_precision
 from i2d_common.image import ImageFormatError, image_to_numpy, numpy_to_image
 from i2d_common.node_main import spin_node
 from i2d_common.params import ParamSpec, declare
@@ -76,6 +76,7 @@ class ServerConfig:
     threads: int = 1
     warmup: int = 1
     random_init_seed: int = 0
+    precision: str = 'auto'
 
 
 def resolve_device(name: str) -> torch.device:
@@ -149,6 +150,7 @@ class ImagineServer:
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.model = build_model(cfg)
+        self.precision = resolve_precision(cfg.precision, self.model.device, WorldModelSetupError)
         self.n_steps = cfg.sampler_steps or None
         self._threads_set: set[int] = set()
         self.count = 0
@@ -168,9 +170,11 @@ class ImagineServer:
             # the main thread's torch.set_num_threads, so set it in every thread that imagines
             torch.set_num_threads(self.cfg.threads)
             self._threads_set.add(tid)
-        out = self.model.imagine(torch.from_numpy(ctx), torch.from_numpy(traj), seed=int(seed), n_steps=self.n_steps)
+        with torch.autocast(self.model.device.type, dtype=torch.bfloat16, enabled=self.precision == 'bf16'):
+            out = self.model.imagine(torch.from_numpy(ctx), torch.from_numpy(traj), seed=int(seed),
+                                     n_steps=self.n_steps)
         frames = out['frames'][0].permute(0, 2, 3, 1).contiguous().cpu().numpy()
-        rewards = out['rewards'][0].cpu().numpy().astype(np.float32)
+        rewards = out['rewards'][0].float().cpu().numpy().astype(np.float32)
         if not np.all(np.isfinite(rewards)):
             raise RequestError('the model predicted non-finite rewards (bad checkpoint?)')
         return frames, rewards
@@ -221,6 +225,9 @@ SPECS = {
     'random_init_seed': ParamSpec('random_init_seed', 'torch seed of random-init weights', (0, 2**31 - 1),
                                   read_only=True),
     'log_period': ParamSpec('log_period', 'seconds between latency log lines', (0.0, 3600.0)),
+    'precision': ParamSpec('precision', "imagine in 'fp32', 'bf16' (autocast) or 'auto' (bf16 where the device "
+                           'computes it natively: 1.4-1.8x faster on this CPU, frames within ~0.2 of 255 levels '
+                           'of fp32; docs/benchmarks/world_model.md)', read_only=True),
 }
 
 
@@ -230,7 +237,7 @@ class DiffDreamerNode(Node):
         base = ServerConfig()
         values = {name: declare(self, SPECS[name], getattr(base, name)) for name in (
             'checkpoint', 'allow_random_init', 'preset', 'device', 'sampler_steps', 'trajectory_frame',
-            'threads', 'warmup', 'random_init_seed')}
+            'threads', 'warmup', 'random_init_seed', 'precision')}
         self.log_period = declare(self, SPECS['log_period'], 5.0)
         self.server = ImagineServer(ServerConfig(**values))
         mc = self.server.model.config
@@ -239,7 +246,8 @@ class DiffDreamerNode(Node):
         self.get_logger().info(
             f'serving {SERVICE}: {"checkpoint " + values["checkpoint"] if values["checkpoint"] else "RANDOM-INIT " + values["preset"]}'
             f', {mc.image_width}x{mc.image_height}, P+1 = {mc.context_frames}, H = {mc.horizon}, '
-            f'device {self.server.model.device}, sampler steps {self.server.n_steps or mc.edm.n_sampling_steps}')
+            f'device {self.server.model.device}, {self.server.precision}, '
+            f'sampler steps {self.server.n_steps or mc.edm.n_sampling_steps}')
 
     def _on_imagine(self, request, response):
         response, times = self.server.handle(request, response)

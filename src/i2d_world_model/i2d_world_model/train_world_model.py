@@ -48,7 +48,7 @@ from .world_model import DiffDreamer, WorldModelBase
 
 MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel}
 
-from i2d_common.atomic import atomic_torch_save
+from i2d_common.atomic import atomic_torch_save, atomic_write
 
 
 @dataclass
@@ -161,16 +161,19 @@ def plot_log(csv_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
     terms = ['loss', 'diffusion', 'dynamics', 'structure', 'reward']
     fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))
     for ax, term in zip(axes, terms):
+        positive = False
         for prefix, style in (('', '-'), ('val_', 'o-')):
             pts = [(int(r['step']), float(r[prefix + term])) for r in rows if r.get(prefix + term)]
             if pts:
                 ax.plot(*zip(*pts), style, ms=3, label='held-out' if prefix else 'train')
-        ax.set_title(term)
+                positive = positive or any(v > 0 for _, v in pts)
+        ax.set_title(term if positive else f'{term} (always 0)')
         ax.set_xlabel('step')
-        ax.set_yscale('log')
+        if positive:  # the autoregressive baseline's dynamics term is 0 throughout (one future frame)
+            ax.set_yscale('log')
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(png_path, dpi=90)
+    atomic_write(png_path, lambda f: fig.savefig(f, dpi=90, format='png'))
     plt.close(fig)
 
 
