@@ -11,4 +11,4 @@ def test_short_benchmark_run_reports_both_sides(tmp_path, capsys):
     text = capsys.readouterr().out
     assert 'round 1: bare' in text and 'with a camera reader' in text and 'median ratio ROS/bare' in text
     row = out.read_text()
-    assert row.startswith('| ') and '--camera' in row and 'with a camera reader: ratio' in row
+    assert row.startswith('| ') and '--camera' in row and row.count('|') == 10

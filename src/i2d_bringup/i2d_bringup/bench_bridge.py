@@ -124,7 +124,9 @@ def main(argv=None) -> int:
     p.add_argument('--scenario', default='day_straight')
     p.add_argument('--seconds', type=float, default=10.0, help='measuring time per side and round')
     p.add_argument('--rounds', type=int, default=3, help='alternating bare/ROS rounds')
-    p.add_argument('--write', type=Path, default=None, help='append the result (markdown) to this file')
+    p.add_argument('--write', type=Path, default=None,
+                   help="append the result as a row of the results table that ends this file "
+                        "(docs/benchmarks/bridge.md)")
     p.add_argument('--camera', action='store_true',
                    help='also measure the graph with a camera subscriber (every frame sent) in each round')
     args = p.parse_args(argv)
@@ -156,8 +158,8 @@ def main(argv=None) -> int:
                 f'{ratio:.2f} ({", ".join(f"{x:.2f}" for x in ratios)}) | {rtf:.2f}x | '
                 f'`python -m i2d_bringup.bench_bridge --seconds {args.seconds:g} --rounds {args.rounds}'
                 f'{" --camera" if args.camera else ""}` |'
-                + (f' with a camera reader: ratio {statistics.median(cam_ratios):.2f} '
-                   f'({", ".join(f"{x:.2f}" for x in cam_ratios)}) |' if cam_ratios else '') + '\n')
+                + (f' {statistics.median(cam_ratios):.2f} ({", ".join(f"{x:.2f}" for x in cam_ratios)}) |'
+                   if cam_ratios else ' |') + '\n')
         with open(args.write, 'a') as f:
             f.write(line)
     return 0
