@@ -212,9 +212,8 @@ def report(res: dict, args, command: str) -> str:
         f'{res["service"]["size"]}, P+1 = {res["service"]["context_frames"]}, H = {res["service"]["horizon"]}, '
         f'{res["sampler_steps"]} Euler steps), imagine precision **{res["precision"]}** (training: fp32), '
         'random weights (cost does not depend on them).',
-        f'`/proc/loadavg` before: `{res["load_before"]}`, after: `{res["load_after"]}`. The machine\'s cores are '
-        'shared with other engineers\' training jobs, so these numbers include contention; the min is the '
-        'least-contended run.',
+        f'`/proc/loadavg` before: `{res["load_before"]}`, after: `{res["load_after"]}` (above ~1 other jobs '
+        'shared the 2 cores; the min is then the least-contended run).',
         '',
         f'Goal: one request < {GOAL_MS:.0f} ms on this 2-core CPU.',
         '',
