@@ -12,3 +12,10 @@ def test_short_benchmark_run_reports_both_sides(tmp_path, capsys):
     assert 'round 1: bare' in text and 'with a camera reader' in text and 'median ratio ROS/bare' in text
     row = out.read_text()
     assert row.startswith('| ') and '--camera' in row and row.count('|') == 10
+
+
+def test_follower_only_loop_runs(capsys):
+    assert bench_bridge.main(['--scenario', 'test_straight', '--seconds', '1', '--rounds', '1',
+                              '--planner', 'none']) == 0
+    text = capsys.readouterr().out
+    assert 'lockstep timeouts 0' in text and 'median ratio ROS/bare' in text

@@ -26,8 +26,8 @@ from pathlib import Path
 from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
 
 
-def bare_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float, int]:
-    """Ticks/s of env.step + render + follower + planner in one loop."""
+def bare_throughput(scenario: str, seconds: float, seed: int = 0, planner: str = 'rule') -> tuple[float, int]:
+    """Ticks/s of env.step + render + follower (+ the rule planner on policy steps) in one loop."""
     from i2d_control.path_tracking import FollowerConfig, PathFollower, transform_path
     from i2d_policy.actions import DEFAULT_ACTION_SPACE
     from i2d_policy.rule_planner import RulePlanner
@@ -43,6 +43,15 @@ def bare_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float
     while time.perf_counter() - t0 < seconds:
         ego = env.ego
         pose = (ego.x, ego.y, ego.yaw)
+        if planner == 'none':  # the follower alone: no plan, it holds the lane
+            v, w = follower.hold_lane(status.lane_offset, status.heading_error, ego.speed, env.config.dt)
+            _, status = env.step(v, w, delta_y=0.0)
+            ticks += 1
+            if status.terminated or status.truncated:
+                seed += 1
+                _, status = env.reset(seed=seed)
+                follower.reset()
+            continue
         if status.plan_due:
             bins = planner.plan(status.lane_index, status.lane_count, status.lane_width,
                                 status.lane_offset, status.heading_error, env.traffic_in_base_link())
@@ -59,12 +68,14 @@ def bare_throughput(scenario: str, seconds: float, seed: int = 0) -> tuple[float
     return ticks / (time.perf_counter() - t0), ticks
 
 
-def ros_throughput(scenario: str, seconds: float, seed: int = 0, camera: bool = False) -> tuple[float, int, int]:
+def ros_throughput(scenario: str, seconds: float, seed: int = 0, camera: bool = False,
+                   planner: str = 'rule') -> tuple[float, int, int]:
     """Ticks/s of the lockstep ROS graph (separate processes), measured on sim/status.
 
     ``camera``: the benchmark also subscribes to ``camera/image_raw`` and ``camera/camera_info``,
     so the bridge converts and sends every frame (the bridge skips topics nobody reads; the DPA
-    graph reads the camera, the rule-planner graph does not)."""
+    graph reads the camera, the rule-planner graph does not). ``planner='none'``: sim_bridge and
+    pid_follower only (the bridge waits for cmd alone, the follower holds the lane)."""
     import tempfile
 
     import rclpy
@@ -75,9 +86,14 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0, camera: bool = 
 
     domain = free_domain_id()
     apply_to_process(domain)
-    specs = [NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters={'scenario': scenario, 'auto_reset': True}),
-             NodeSpec('i2d_policy', 'rule_planner'),
-             NodeSpec('i2d_control', 'pid_follower')]
+    if planner == 'none':
+        specs = [NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters={'scenario': scenario, 'auto_reset': True,
+                                                                        'wait_for_plan': False}),
+                 NodeSpec('i2d_control', 'pid_follower', parameters={'lockstep': False})]
+    else:
+        specs = [NodeSpec('i2d_sim_bridge', 'sim_bridge', parameters={'scenario': scenario, 'auto_reset': True}),
+                 NodeSpec('i2d_policy', 'rule_planner'),
+                 NodeSpec('i2d_control', 'pid_follower')]
     stack = Stack(specs, ros_environment(domain), Path(tempfile.mkdtemp(prefix='i2d-bench-')))
     stack.start()
     rclpy.init()
@@ -85,9 +101,10 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0, camera: bool = 
     statuses = []
     client.create_subscription(StepStatus, 'sim/status',
                                lambda m: statuses.append((m.episode, m.lockstep_timeouts)), 100)
-    pairs = [('cmd', 'sim_bridge'), ('plan', 'sim_bridge'), ('plan', 'pid_follower'),
-             ('odom', 'pid_follower'), ('sim/status', 'pid_follower'),
-             ('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')]
+    pairs = [('cmd', 'sim_bridge'), ('odom', 'pid_follower'), ('sim/status', 'pid_follower')]
+    if planner != 'none':
+        pairs += [('plan', 'sim_bridge'), ('plan', 'pid_follower'), ('sim/status', 'rule_planner'),
+                  ('sim/traffic', 'rule_planner')]
     frames = []
     if camera:
         from sensor_msgs.msg import CameraInfo, Image
@@ -127,20 +144,23 @@ def main(argv=None) -> int:
     p.add_argument('--write', type=Path, default=None,
                    help="append the result as a row of the results table that ends this file "
                         "(docs/benchmarks/bridge.md)")
+    p.add_argument('--planner', choices=('rule', 'none'), default='rule',
+                   help="'rule': the rule planner in both loops; 'none': the follower alone (holds the lane)")
     p.add_argument('--camera', action='store_true',
                    help='also measure the graph with a camera subscriber (every frame sent) in each round')
     args = p.parse_args(argv)
     ratios, ros_rates, bare_rates, cam_ratios = [], [], [], []
     for r in range(args.rounds):
-        bare, bare_ticks = bare_throughput(args.scenario, args.seconds, seed=r)
-        ros, ros_ticks, timeouts = ros_throughput(args.scenario, args.seconds, seed=r)
+        bare, bare_ticks = bare_throughput(args.scenario, args.seconds, seed=r, planner=args.planner)
+        ros, ros_ticks, timeouts = ros_throughput(args.scenario, args.seconds, seed=r, planner=args.planner)
         ratios.append(ros / bare)
         ros_rates.append(ros)
         bare_rates.append(bare)
         line = (f'round {r + 1}: bare {bare:6.1f} ticks/s, ROS {ros:6.1f} ticks/s '
                 f'(lockstep timeouts {timeouts}), ratio {ros / bare:.2f}')
         if args.camera:
-            cam, _, cam_timeouts = ros_throughput(args.scenario, args.seconds, seed=r, camera=True)
+            cam, _, cam_timeouts = ros_throughput(args.scenario, args.seconds, seed=r, camera=True,
+                                                  planner=args.planner)
             cam_ratios.append(cam / bare)
             line += f'; with a camera reader {cam:6.1f} ticks/s (timeouts {cam_timeouts}), ratio {cam / bare:.2f}'
         print(line + f', load {open("/proc/loadavg").read().split()[0]}', flush=True)
@@ -157,7 +177,7 @@ def main(argv=None) -> int:
                 f'{open("/proc/loadavg").read().split()[0]} | {args.scenario} | {bare:.1f} | {ros:.1f} | '
                 f'{ratio:.2f} ({", ".join(f"{x:.2f}" for x in ratios)}) | {rtf:.2f}x | '
                 f'`python -m i2d_bringup.bench_bridge --seconds {args.seconds:g} --rounds {args.rounds}'
-                f'{" --camera" if args.camera else ""}` |'
+                f'{" --planner none" if args.planner == "none" else ""}{" --camera" if args.camera else ""}` |'
                 + (f' {statistics.median(cam_ratios):.2f} ({", ".join(f"{x:.2f}" for x in cam_ratios)}) |'
                    if cam_ratios else ' |') + '\n')
         with open(args.write, 'a') as f:
