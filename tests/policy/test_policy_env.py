@@ -140,3 +140,5 @@ def test_driving_state_labels_read_the_ground_truth():
     assert (lab[5], lab[6]) == (float(exists_left), float(exists_right))
     for j, exists in ((2, exists_left), (4, exists_right)):
         assert lab[j] == (1.0 if exists else 0.0)   # nothing ahead in the adjacent lanes
+    # across the road: the centre of lane i of n is at (i + 0.5) / n
+    assert lab[7] == pytest.approx((st.lane_index + 0.5 - st.lane_offset / st.lane_width) / st.lane_count, abs=1e-6)

@@ -62,7 +62,7 @@ __all__ = ['PolicyEnv', 'SimEnvConfig', 'SimPolicyEnv', 'episode_schedule', 'dri
            'DRIVING_STATE_LABELS']
 
 DRIVING_STATE_LABELS = ('lane_offset', 'heading_error', 'room_left', 'room_ego', 'room_right',
-                        'left_lane_exists', 'right_lane_exists')
+                        'left_lane_exists', 'right_lane_exists', 'road_position')
 """Names of :func:`driving_state_labels`' columns."""
 
 ROOM_SCALE = 30.0
@@ -72,11 +72,14 @@ _LANE_GEOMETRY = RulePlanner()
 
 
 def driving_state_labels(status: TickStatus, traffic: np.ndarray) -> np.ndarray:
-    """Ground truth of one state as 7 numbers of order 1 (names in ``DRIVING_STATE_LABELS``).
+    """Ground truth of one state as 8 numbers of order 1 (names in ``DRIVING_STATE_LABELS``).
 
     lane offset / lane width; heading error / 0.2 rad; the room ahead (bumper to bumper) in the
     lane to the left, the ego's lane and the lane to the right, clipped to 30 m and divided by it
-    (0 where the lane does not exist, 1 when nothing is ahead); whether a left / right lane exists.
+    (0 where the lane does not exist, 1 when nothing is ahead); whether a left / right lane exists;
+    the position across the road, 0 at the left edge of the lanes and 1 at the right edge (unlike
+    the lane offset it does not jump when the ego crosses a lane line, and it says how near the
+    road's edge the ego is).
     ``traffic``: (N, 5) poses in base_link (``DrivingEnv.traffic_in_base_link``). PRIVILEGED: what
     a state encoder should be able to read from the frames; used only as pretraining targets.
     """
@@ -86,8 +89,9 @@ def driving_state_labels(status: TickStatus, traffic: np.ndarray) -> np.ndarray:
     exists = np.isfinite(rooms) | np.isinf(rooms)
     rooms = np.where(exists, np.clip(np.nan_to_num(rooms, nan=0.0, posinf=ROOM_SCALE), 0.0, ROOM_SCALE)
                      / ROOM_SCALE, 0.0)
+    across = (status.lane_index + 0.5) * width - status.lane_offset   # from the lanes' left edge, m
     return np.array([status.lane_offset / width, status.heading_error / 0.2, *rooms,
-                     float(exists[0]), float(exists[2])], dtype=np.float32)
+                     float(exists[0]), float(exists[2]), across / (status.lane_count * width)], dtype=np.float32)
 
 
 class PolicyEnv(Protocol):
@@ -305,7 +309,7 @@ class SimPolicyEnv:
                 torch.from_numpy(truncated), info)
 
     def driving_state(self) -> torch.Tensor:
-        """(N, 7) float32 :func:`driving_state_labels` of each sub-env's current observation
+        """(N, 8) float32 :func:`driving_state_labels` of each sub-env's current observation
         (PRIVILEGED ground truth, for encoder pretraining targets only)."""
         return torch.from_numpy(np.stack([driving_state_labels(s.last_status, s.env.traffic_in_base_link())
                                           for s in self._subs]))
