@@ -455,7 +455,7 @@ def evaluate(actor: DiffusionPolicyActor, env_cfg: SimEnvConfig, episodes: int, 
 def warmup_clips(actor: DiffusionPolicyActor, cfg: TrainConfig,
                  device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Clips (M, P+2, 3, h, w) uint8 of the initial policy's rollouts (P+1 context frames and the
-    next one) and the driving-state labels (M, 7) of each context's last frame.
+    next one) and the driving-state labels (M, 8) of each context's last frame.
 
     Played on an episode schedule of its own (rank 10000), apart from the training episodes.
     """
