@@ -41,6 +41,7 @@ import torch
 from i2d_common.image import image_to_numpy, numpy_to_image
 from i2d_common.stamps import ns_to_stamp
 
+from .dpa import DiffusionPolicyActor
 from .dpa_policy_node import FAST_PATHS, DPAPlanner, DPAPlannerConfig, build_actor, plan_to_path, plan_seed
 
 STAGES = ('decode', 'push', 'state', 'sample', 'convert')
@@ -245,7 +246,10 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
         while time.monotonic() < settle:
             ex.spin_once(timeout_sec=0.05)
         rng = np.random.default_rng(1)
-        frames = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(16)]
+        h, w = 64, 64   # the paper-size actor's frames; a checkpoint says its own
+        if args.checkpoint:
+            h, w = DiffusionPolicyActor.read_checkpoint(args.checkpoint)['config']['encoder']['image_size']
+        frames = [rng.integers(0, 256, (int(h), int(w), 3), dtype=np.uint8) for _ in range(16)]
         info['load_before'] = loadavg()
         total = args.ros_warmup + args.plans
         for i in range(total):
