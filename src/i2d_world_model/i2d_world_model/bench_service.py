@@ -199,6 +199,84 @@ def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp3
         rclpy.try_shutdown(context=ctx)
 
 
+def bench_service_process(preset: str, threads: int, repeats: int, precision: str = 'fp32',
+                          start_timeout: float = 120.0) -> dict:
+    """Round trips to a `diffdreamer` node running in a process of its own (as a deployment runs
+    it): the client alone in this process, spun in the calling thread."""
+    import subprocess
+    import tempfile
+
+    from ament_index_python.packages import get_package_prefix
+
+    from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
+    domain = free_domain_id()
+    apply_to_process(domain)
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from i2d_common.image import numpy_to_image
+    from i2d_interfaces.srv import ImagineFutures
+
+    from .diffdreamer_node import SERVICE
+
+    exe = os.path.join(get_package_prefix('i2d_world_model'), 'lib', 'i2d_world_model', 'diffdreamer')
+    params = {'allow_random_init': 'true', 'preset': preset, 'threads': str(threads), 'warmup': '1',
+              'precision': precision, 'log_period': '3600.0'}
+    cmd = [str(exe), '--ros-args'] + [a for k, v in params.items() for a in ('-p', f'{k}:={v}')]
+    log = tempfile.NamedTemporaryFile(prefix='i2d-bench-diffdreamer-', suffix='.log', delete=False)
+    proc = subprocess.Popen(cmd, env=ros_environment(domain), stdout=log, stderr=subprocess.STDOUT)
+    ctx = Context()
+    rclpy.init(context=ctx)
+    peer = None
+    try:
+        cfg = C.PRESETS[preset]()
+        peer = Node('bench_client', context=ctx)
+        client = peer.create_client(ImagineFutures, SERVICE)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(peer)
+        deadline = time.monotonic() + start_timeout
+        while not client.service_is_ready():
+            if proc.poll() is not None:
+                raise RuntimeError(f'diffdreamer exited with {proc.returncode}: see {log.name}')
+            if time.monotonic() > deadline:
+                raise RuntimeError(f'{SERVICE} did not appear in {start_timeout} s: see {log.name}')
+            ex.spin_once(timeout_sec=0.1)
+        rng = np.random.default_rng(0)
+        req = ImagineFutures.Request()
+        req.context = [numpy_to_image(rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8))
+                       for _ in range(cfg.context_frames)]
+        req.trajectory = Path()
+        req.trajectory.header.frame_id = 'base_link'
+        for i in range(cfg.horizon):
+            ps = PoseStamped()
+            ps.pose.position.x, ps.pose.position.y = float(i + 1), 0.1 * (i + 1)
+            req.trajectory.poses.append(ps)
+        ts = []
+        for i in range(repeats + 1):
+            req.seed = i
+            t = time.perf_counter()
+            fut = client.call_async(req)
+            ex.spin_until_future_complete(fut, timeout_sec=60.0)
+            if not fut.done() or not fut.result().success:
+                raise RuntimeError(f'request {i} failed: {fut.result().message if fut.done() else "no answer in 60 s"}')
+            if i > 0:  # the first one is a warm-up
+                ts.append(time.perf_counter() - t)
+        return {'service_process': _pct(ts)}
+    finally:
+        if peer is not None:
+            peer.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
 def report(res: dict, args, command: str) -> str:
     s, h, c = res['service']['service'], res['service']['handler'], res['service']['core_b1']
     tr = res['train']
@@ -223,9 +301,15 @@ def report(res: dict, args, command: str) -> str:
         f'{s["p50"]:.0f} ms | {s["p99"]:.0f} ms | {s["min"]:.0f} ms | {s["n"]} |',
         f'| of which inside the service handler (decode + imagine + encode) | {h["p50"]:.0f} ms | {h["p99"]:.0f} ms | '
         f'{h["min"]:.0f} ms | {h["n"]} |',
+    ] + ([
+        f'| one request to a `diffdreamer` node in its own process, round trip | '
+        f'{res["process"]["p50"]:.0f} ms | {res["process"]["p99"]:.0f} ms | {res["process"]["min"]:.0f} ms | '
+        f'{res["process"]["n"]} |'] if res.get('process') else []) + [
         f'| in-core `DiffDreamer.imagine`, batch 1 (same model, interleaved with the requests) | {c["p50"]:.0f} ms | {c["p99"]:.0f} ms | {c["min"]:.0f} ms | {c["n"]} |',
         '',
-        f'Goal met at p50: **{"yes" if s["p50"] < GOAL_MS else "no"}**; at p99: **{"yes" if s["p99"] < GOAL_MS else "no"}**.',
+        f'Goal met at p50: **{"yes" if s["p50"] < GOAL_MS else "no"}**; at p99: **{"yes" if s["p99"] < GOAL_MS else "no"}**'
+        + (f'; node in its own process, p50: **{"yes" if res["process"]["p50"] < GOAL_MS else "no"}**'
+           if res.get('process') else '') + '.',
         '',
         '| batched imagination, batch | median time per imagine call | imagined policy steps/s | imagines/s |',
         '|---|---|---|---|',
@@ -257,6 +341,8 @@ def main(argv=None) -> int:
     ap.add_argument('--train-repeats', type=int, default=4)
     ap.add_argument('--out', default='', help='markdown report to write (default: print only)')
     ap.add_argument('--append', action='store_true', help='append to --out as a further section instead of replacing it')
+    ap.add_argument('--separate-process', action='store_true',
+                    help='also time requests to a diffdreamer node started as a process of its own')
     ap.add_argument('--precision', default='auto', choices=('auto', 'fp32', 'bf16'),
                     help="imagine precision, as the node's parameter (auto: bf16 where the CPU has it)")
     args = ap.parse_args(argv)
@@ -267,6 +353,9 @@ def main(argv=None) -> int:
     from i2d_common.device import resolve_precision
     res['precision'] = resolve_precision(args.precision, torch.device('cpu'))
     res['service'] = bench_service(args.preset, args.threads, args.repeats, res['precision'])
+    if args.separate_process:
+        res['process'] = bench_service_process(args.preset, args.threads, args.repeats,
+                                               res['precision'])['service_process']
     torch.manual_seed(0)
     model = DiffDreamer(C.PRESETS[args.preset]()).eval()
     res['params'] = sum(p.numel() for p in model.parameters())
