@@ -942,6 +942,10 @@ def main(argv: list[str] | None = None) -> None:
         return
     try:
         train(cfg)
+        if dist.is_initialized():
+            # every rank reaches teardown together: a rank that destroyed its gloo group while the
+            # other was still finishing aborted once ("terminate called without an active exception")
+            dist.barrier()
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
