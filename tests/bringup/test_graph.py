@@ -195,8 +195,10 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     import signal
     import time
 
+    # many episodes: the signal must come while it drives (one rule-planner episode of day_straight
+    # can end in ~3 s on an idle machine)
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--planner', 'rule', '--quiet',
-           '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
+           '--episodes', '50', '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
            '--record', str(tmp_path / 'bag')]
     proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)

@@ -229,7 +229,10 @@ def main(argv=None) -> int:
         client.destroy_node()
         rclpy.try_shutdown()
         codes = stack.stop(last=('bag_recorder',), drain=2.0)
-        bad = {n: c for n, c in codes.items() if c not in (0, -2, 130, None)}
+        if stack.interrupted:  # Ctrl-C during the shutdown: every node is stopped all the same
+            print('drive: interrupted while stopping the nodes', file=sys.stderr)
+            code = 130
+        bad = {n: c for n, c in codes.items() if c not in (0, -2, -9, 130, None)}
         if bad and code == 0:
             print(f'drive: nodes exited uncleanly: {bad}', file=sys.stderr)
     if results:

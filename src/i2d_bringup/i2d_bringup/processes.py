@@ -68,6 +68,8 @@ class Stack:
         self.log_dir = Path(log_dir)
         self.procs: dict[str, subprocess.Popen] = {}
         self._logs: dict[str, object] = {}
+        self.interrupted = False
+        """True once a Ctrl-C arrived inside :meth:`stop`."""
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -100,15 +102,36 @@ class Stack:
 
         The nodes named in ``last`` (the recorder) are stopped after the others, ``drain`` seconds
         later, so messages already in flight to them when the publishers stopped still arrive.
+        A Ctrl-C during the drain skips the rest of it; one while signalling kills what is left.
+        Either way no node outlives this call, and ``interrupted`` becomes True.
         """
         first = [p for n, p in self.procs.items() if n not in last]
         later = [p for n, p in self.procs.items() if n in last]
-        self._signal_all(first, grace)
-        if later:
-            time.sleep(drain)
-            self._signal_all(later, grace)
-        for log in self._logs.values():
-            log.close()
+        try:
+            self._signal_all(first, grace)
+            if later:
+                try:
+                    time.sleep(drain)
+                except KeyboardInterrupt:  # Ctrl-C while draining: stop the recorder now, cleanly
+                    self.interrupted = True
+                self._signal_all(later, grace)
+        except KeyboardInterrupt:
+            # Ctrl-C while the nodes are being stopped: no more waiting, but no node is left behind
+            self.interrupted = True
+            for p in self.procs.values():
+                if p.poll() is None:
+                    try:
+                        os.killpg(p.pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+            for p in self.procs.values():
+                try:
+                    p.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    pass
+        finally:
+            for log in self._logs.values():
+                log.close()
         return {name: p.returncode for name, p in self.procs.items()}
 
     @staticmethod
