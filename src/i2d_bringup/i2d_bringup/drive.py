@@ -55,12 +55,8 @@ def checkpoint_image_size(path: Path) -> tuple[int, int]:
     """(width, height) of the frames a DPA checkpoint was trained on (ValueError if unreadable)."""
     from i2d_policy.dpa import DiffusionPolicyActor
 
-    cfg = DiffusionPolicyActor.read_checkpoint(path)['config']
-    try:
-        h, w = cfg['encoder']['image_size']
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f'{path}: no encoder.image_size in its config') from exc
-    return int(w), int(h)
+    h, w = DiffusionPolicyActor.checkpoint_image_size(path)
+    return w, h
 
 DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status',
                          'sim/traffic', 'plan', 'cmd')

@@ -248,8 +248,8 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
         rng = np.random.default_rng(1)
         h, w = 64, 64   # the paper-size actor's frames; a checkpoint says its own
         if args.checkpoint:
-            h, w = DiffusionPolicyActor.read_checkpoint(args.checkpoint)['config']['encoder']['image_size']
-        frames = [rng.integers(0, 256, (int(h), int(w), 3), dtype=np.uint8) for _ in range(16)]
+            h, w = DiffusionPolicyActor.checkpoint_image_size(args.checkpoint)
+        frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(16)]
         info['load_before'] = loadavg()
         total = args.ros_warmup + args.plans
         for i in range(total):

@@ -240,6 +240,16 @@ class DiffusionPolicyActor(nn.Module):
                 raise ValueError(f'{path} is missing its "{key}"')
         return payload
 
+    @classmethod
+    def checkpoint_image_size(cls, path: str | os.PathLike) -> tuple[int, int]:
+        """(height, width) of the frames a checkpoint's actor takes; ValueError if unreadable."""
+        cfg = cls.read_checkpoint(path)['config']
+        try:
+            h, w = cfg['encoder']['image_size']
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f'{path}: no encoder.image_size in its config') from exc
+        return int(h), int(w)
+
     def load(self, path: str | os.PathLike) -> dict[str, Any]:
         """Load weights saved by :meth:`save` into this actor; returns the checkpoint's ``extra``.
 

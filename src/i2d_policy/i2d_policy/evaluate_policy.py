@@ -98,12 +98,8 @@ def rule_plans(n_envs: int) -> tuple[PlanFn, Callable[[int], None]]:
     planners = [RulePlanner() for _ in range(n_envs)]
 
     def plan(obs: torch.Tensor, env: SimPolicyEnv) -> np.ndarray:
-        out = []
-        for p, sub in zip(planners, env._subs):
-            st = sub.last_status
-            out.append(p.plan(st.lane_index, st.lane_count, st.lane_width, st.lane_offset, st.heading_error,
-                              sub.env.traffic_in_base_link()))
-        return np.stack(out).astype(np.int64)
+        return np.stack([p.plan(st.lane_index, st.lane_count, st.lane_width, st.lane_offset, st.heading_error, tr)
+                         for p, (st, tr) in zip(planners, env.ground_truth())]).astype(np.int64)
     return plan, lambda i: planners[i].reset()
 
 

@@ -86,7 +86,7 @@ def driving_state_labels(status: TickStatus, traffic: np.ndarray) -> np.ndarray:
     width = float(status.lane_width)
     rooms = _LANE_GEOMETRY.lane_rooms(status.lane_index, status.lane_count, width, status.lane_offset,
                                       status.heading_error, traffic)
-    exists = np.isfinite(rooms) | np.isinf(rooms)
+    exists = ~np.isnan(rooms)
     rooms = np.where(exists, np.clip(np.nan_to_num(rooms, nan=0.0, posinf=ROOM_SCALE), 0.0, ROOM_SCALE)
                      / ROOM_SCALE, 0.0)
     across = (status.lane_index + 0.5) * width - status.lane_offset   # from the lanes' left edge, m
@@ -308,11 +308,16 @@ class SimPolicyEnv:
         return (self._to_chw(obs), torch.from_numpy(reward), torch.from_numpy(terminated),
                 torch.from_numpy(truncated), info)
 
+    def ground_truth(self) -> list[tuple[TickStatus, np.ndarray]]:
+        """Per sub-env, PRIVILEGED: the status of its current observation's tick and the other cars
+        in base_link ((M, 5), ``DrivingEnv.traffic_in_base_link``). For pretraining targets and the
+        privileged reference planner only, never a policy input."""
+        return [(s.last_status, s.env.traffic_in_base_link()) for s in self._subs]
+
     def driving_state(self) -> torch.Tensor:
         """(N, 8) float32 :func:`driving_state_labels` of each sub-env's current observation
         (PRIVILEGED ground truth, for encoder pretraining targets only)."""
-        return torch.from_numpy(np.stack([driving_state_labels(s.last_status, s.env.traffic_in_base_link())
-                                          for s in self._subs]))
+        return torch.from_numpy(np.stack([driving_state_labels(st, tr) for st, tr in self.ground_truth()]))
 
     # -------------------------------------------------------------- snapshots
     def get_state(self) -> dict[str, Any]:

@@ -68,6 +68,27 @@ def _autocast(precision: str):
     return torch.autocast('cpu', dtype=torch.bfloat16, enabled=precision == 'bf16')
 
 
+def _request(cfg: C.WorldModelConfig):
+    """An ImagineFutures request for ``cfg``: P+1 random rgb8 frames and an H-pose Path (dY 0.1 m/m)."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path
+
+    from i2d_common.image import numpy_to_image
+    from i2d_interfaces.srv import ImagineFutures
+
+    rng = np.random.default_rng(0)
+    req = ImagineFutures.Request()
+    req.context = [numpy_to_image(rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8))
+                   for _ in range(cfg.context_frames)]
+    req.trajectory = Path()
+    req.trajectory.header.frame_id = 'base_link'
+    for i in range(cfg.horizon):
+        ps = PoseStamped()
+        ps.pose.position.x, ps.pose.position.y = float(i + 1), 0.1 * (i + 1)
+        req.trajectory.poses.append(ps)
+    return req
+
+
 def bench_core(model: DiffDreamer, repeats: int, batches: list[int], precision: str = 'fp32') -> dict:
     cfg = model.config
     out = {'throughput': {}}
@@ -117,14 +138,11 @@ def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp3
     from i2d_common.dds import apply_to_process, free_domain_id
     apply_to_process(free_domain_id())
     import rclpy
-    from geometry_msgs.msg import PoseStamped
-    from nav_msgs.msg import Path
     from rclpy.context import Context
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from i2d_common.image import numpy_to_image
     from i2d_interfaces.srv import ImagineFutures
 
     from .diffdreamer_node import SERVICE, DiffDreamerNode
@@ -147,16 +165,7 @@ def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp3
         spin.start()
         if not client.wait_for_service(timeout_sec=30):
             raise RuntimeError(f'{SERVICE} did not appear')
-        rng = np.random.default_rng(0)
-        req = ImagineFutures.Request()
-        req.context = [numpy_to_image(rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8))
-                       for _ in range(cfg.context_frames)]
-        req.trajectory = Path()
-        req.trajectory.header.frame_id = 'base_link'
-        for i in range(cfg.horizon):
-            ps = PoseStamped()
-            ps.pose.position.x, ps.pose.position.y = float(i + 1), 0.1 * (i + 1)
-            req.trajectory.poses.append(ps)
+        req = _request(cfg)
 
         def call(seed: int):
             req.seed = seed
@@ -212,13 +221,10 @@ def bench_service_process(preset: str, threads: int, repeats: int, precision: st
     domain = free_domain_id()
     apply_to_process(domain)
     import rclpy
-    from geometry_msgs.msg import PoseStamped
-    from nav_msgs.msg import Path
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from i2d_common.image import numpy_to_image
     from i2d_interfaces.srv import ImagineFutures
 
     from .diffdreamer_node import SERVICE
@@ -245,16 +251,7 @@ def bench_service_process(preset: str, threads: int, repeats: int, precision: st
             if time.monotonic() > deadline:
                 raise RuntimeError(f'{SERVICE} did not appear in {start_timeout} s: see {log.name}')
             ex.spin_once(timeout_sec=0.1)
-        rng = np.random.default_rng(0)
-        req = ImagineFutures.Request()
-        req.context = [numpy_to_image(rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8))
-                       for _ in range(cfg.context_frames)]
-        req.trajectory = Path()
-        req.trajectory.header.frame_id = 'base_link'
-        for i in range(cfg.horizon):
-            ps = PoseStamped()
-            ps.pose.position.x, ps.pose.position.y = float(i + 1), 0.1 * (i + 1)
-            req.trajectory.poses.append(ps)
+        req = _request(cfg)
         ts = []
         for i in range(repeats + 1):
             req.seed = i
