@@ -273,3 +273,65 @@ def test_closed_loop_boxed_in_keeps_lane():
     # a slow car ahead in lane 1 and slow cars alongside in lanes 0 and 2 at the same speed
     ego, _ = _closed_loop(1, 3, [(12.0, 1, 1.9), (0.5, 0, 1.9), (0.5, 2, 1.9)], duration=5.0)
     assert np.all(np.abs(ego[:, 1] + W) < 0.05)
+
+
+def test_exploration_excursions_hold_one_nonzero_bin_and_are_reproducible():
+    cfg = RulePlannerConfig(explore_prob=0.3, explore_min_steps=2, explore_max_steps=4, explore_seed=7)
+    runs = []
+    for _ in range(2):
+        p = RulePlanner(cfg)
+        runs.append([p.plan(1, 3, W, 0.0, 0.0, None) for _ in range(200)])
+    for a, b in zip(*runs):  # same seed, same plans
+        np.testing.assert_array_equal(a, b)
+    plans = runs[0]
+    excursion = [not np.array_equal(b, np.full(9, A.zero_bin)) for b in plans]
+    assert 0.2 < np.mean(excursion) < 0.9  # centred on a free road the rules alone go straight
+    # each excursion: one non-zero bin over all H steps, held for 2..4 consecutive plans
+    i, lengths, bins_seen = 0, [], set()
+    while i < len(plans):
+        if not excursion[i]:
+            i += 1
+            continue
+        b = plans[i][0]
+        assert b != A.zero_bin and np.all(plans[i] == b)
+        j = i
+        while j < len(plans) and excursion[j] and plans[j][0] == b:
+            j += 1
+        if j < len(plans):  # the last one may be cut short by the end of the run
+            lengths.append(j - i)
+        bins_seen.add(int(b))
+        i = j
+    # back-to-back excursions with the same bin merge here, hence <= 2 * max
+    assert min(lengths) >= 2 and max(lengths) <= 8 and len(bins_seen) >= 5
+    # off by default; a reset ends the excursion in progress
+    assert all(np.array_equal(RulePlanner().plan(1, 3, W, 0.0, 0.0, None), np.full(9, A.zero_bin))
+               for _ in range(50))
+    p = RulePlanner(RulePlannerConfig(explore_prob=1.0, explore_min_steps=9, explore_max_steps=9))
+    p.plan(1, 3, W, 0.0, 0.0, None)
+    assert p.excursion_left == 8 and p.last_reason.startswith('exploring')
+    p.reset()
+    assert p.excursion_left == 0
+
+
+def test_exploration_stays_on_the_road():
+    cfg = RulePlannerConfig(explore_prob=1.0, explore_min_steps=3, explore_max_steps=9, explore_margin=2.0)
+    # one 3.5 m lane: 1.75 m to either edge is less than the margin, never an excursion
+    p = RulePlanner(cfg)
+    assert all(np.array_equal(p.plan(0, 1, W, 0.0, 0.0, None), np.full(9, A.zero_bin)) for _ in range(30))
+    # leftmost of three lanes, 0.5 m left of its centre: 1.25 - 2 < 0 on the left, so only right
+    # lines, each ending >= 2 m from the right edge (9.25 m away) after its plans of ~1 m each
+    p = RulePlanner(cfg)
+    for _ in range(100):
+        bins = p.plan(0, 3, W, 0.5, 0.0, None)
+        c = A.bin_centres[bins[0]]
+        assert c < 0
+        n = p.excursion_left + 1  # plans of this excursion from here on, this one included
+        assert n * abs(c) <= 2.5 * W + 0.5 - 2.0 + 1e-9
+
+
+@pytest.mark.parametrize('kw', [dict(explore_prob=1.5), dict(explore_prob=-0.1),
+                                dict(explore_min_steps=0), dict(explore_min_steps=5, explore_max_steps=4),
+                                dict(explore_seed=1.5)])
+def test_bad_exploration_settings_are_refused(kw):
+    with pytest.raises(ValueError, match='explore'):
+        RulePlanner(RulePlannerConfig(**kw))

@@ -80,6 +80,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         '(exploration, e.g. to record world-model data)')
     p.add_argument('--random-init', action='store_true',
                    help='--planner dpa: no checkpoint, an untrained random-init actor (smoke tests)')
+    p.add_argument('--explore', type=float, default=0.0,
+                   help='--planner rule: probability per plan of an exploration excursion (a random '
+                        'straight line held for a few plans, seeded by --seed; for world-model data)')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
@@ -94,6 +97,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init or args.eta != 0.0):
         p.error('--checkpoint, --random-init and --eta apply to --planner dpa only')
+    if args.planner != 'rule' and args.explore != 0.0:
+        p.error('--explore applies to --planner rule only (the DPA explores with --eta)')
+    if not 0.0 <= args.explore <= 1.0:
+        p.error(f'--explore must be in [0, 1], got {args.explore}')
     if not 0.0 <= args.eta <= 1.0:
         p.error(f'--eta must be in [0, 1], got {args.eta}')
     if args.checkpoint is not None and args.random_init:
@@ -126,7 +133,10 @@ def planner_spec(args) -> NodeSpec:
         if args.camera_size:  # the actor must take the bridge's frames: a mismatch fails at start
             params['image_width'], params['image_height'] = args.camera_size
         return NodeSpec('i2d_policy', 'dpa_policy', parameters=params)
-    return NodeSpec('i2d_policy', 'rule_planner', parameters={'use_sim_time': True})
+    params = {'use_sim_time': True}
+    if args.explore > 0.0:
+        params.update(explore_prob=float(args.explore), explore_seed=int(args.seed))
+    return NodeSpec('i2d_policy', 'rule_planner', parameters=params)
 
 
 def stack_specs(args) -> list[NodeSpec]:

@@ -18,6 +18,14 @@ Behaviour:
   its lane, the target lane is blocked within the much smaller ``abort_gap_ahead`` /
   ``abort_gap_behind``.
 - No preferred lane: once the way is clear it stays in whatever lane it is in.
+- Exploration (off by default; for recording world-model data): with probability ``explore_prob``
+  per plan, an excursion starts: for the next ``explore_min_steps`` .. ``explore_max_steps`` plans
+  (drawn uniformly) every plan is one random non-zero dY bin held over all H steps, a straight line
+  at a random angle. Only lines that keep ``explore_margin`` from the road's edge over the
+  excursion (about 1 m of travel per plan) are drawn, so exploring rarely ends an episode. The plans of one excursion agree with each other, so the frames that follow a
+  plan really show the motion it asks for (a world model learns what a trajectory does from them);
+  afterwards the rules steer back to a lane. Draws come from a generator seeded by
+  ``explore_seed`` at construction, so a run is reproducible.
 
 Output: the paper's action, ``H`` bins (dY per dX = 1 m step, see :mod:`.actions`). Each step
 follows the slope of the target lane's centre line and removes ``lateral_gain`` of the remaining
@@ -76,6 +84,17 @@ class RulePlannerConfig:
     """The ego's speed (m/s), used only with ``traffic_speed``."""
     prefer_left: bool = True
     """Between two equally free adjacent lanes, change to the left one (overtake on the left)."""
+    explore_prob: float = 0.0
+    """Probability per plan of starting an exploration excursion, [0, 1] (0 = never)."""
+    explore_min_steps: int = 3
+    """Fewest plans an excursion lasts (>= 1)."""
+    explore_max_steps: int = 9
+    """Most plans an excursion lasts (>= explore_min_steps)."""
+    explore_seed: int = 0
+    """Seed of the exploration draws."""
+    explore_margin: float = 2.0
+    """An excursion ends at least this far (m, ego centre) from the road's edge: half the car's
+    width plus room to turn back."""
 
     def check(self) -> str | None:
         """Return the reason this config is unusable, or None (never raises)."""
@@ -87,6 +106,14 @@ class RulePlannerConfig:
                 return f'{f.name}={v!r} must be a finite number'
             if v < 0.0:
                 return f'{f.name}={v!r} must be >= 0'
+        if not 0.0 <= self.explore_prob <= 1.0:
+            return f'explore_prob={self.explore_prob!r} must be in [0, 1]'
+        for name in ('explore_min_steps', 'explore_max_steps', 'explore_seed'):
+            if int(getattr(self, name)) != getattr(self, name):
+                return f'{name}={getattr(self, name)!r} must be an integer'
+        if not 1 <= self.explore_min_steps <= self.explore_max_steps:
+            return (f'need 1 <= explore_min_steps <= explore_max_steps, got '
+                    f'{self.explore_min_steps}, {self.explore_max_steps}')
         if not 0.0 < self.lateral_gain <= 1.0:
             return f'lateral_gain={self.lateral_gain!r} must be in (0, 1]'
         if self.abort_gap_ahead > self.free_gap_ahead or self.abort_gap_behind > self.free_gap_behind:
@@ -109,6 +136,7 @@ class RulePlanner:
             raise ValueError(f'invalid RulePlannerConfig: {reason}')
         self.cfg = cfg
         self.actions = action_space
+        self._rng = np.random.default_rng(int(cfg.explore_seed))
         self.reset()
 
     def reset(self) -> None:
@@ -117,6 +145,10 @@ class RulePlanner:
         """Committed target lane index (0 = leftmost) of a lane change in progress, else None."""
         self.last_reason: str = 'reset'
         """Why the last plan chose its lane (for logs)."""
+        self.excursion_left: int = 0
+        """Plans left in the exploration excursion in progress (0 = none)."""
+        self.excursion_bin: int = self.actions.zero_bin
+        """The dY bin the excursion in progress holds."""
 
     # --------------------------------------------------------------- traffic
     def _lane_frame(self, traffic: np.ndarray, lane_offset: float, heading_error: float,
@@ -216,6 +248,8 @@ class RulePlanner:
         # A car turned across the road (an episode about to end) still gets a plan back to the
         # lane rather than an exception: the lane geometry is taken at a bounded angle.
         heading_error = min(max(heading_error, -MAX_HEADING_ERROR), MAX_HEADING_ERROR)
+        if self._exploring(lane_index, lane_count, lane_width, lane_offset):
+            return np.full(self.actions.horizon, self.excursion_bin, dtype=np.int64)
         tr, slower = self._clean_traffic(traffic, traffic_speed)
         geo = self._lane_frame(tr, lane_offset, heading_error, lane_width)
 
@@ -223,6 +257,33 @@ class RulePlanner:
                                                        lane_offset, geo, slower)
         k = lane_index - target  # lanes to the left (+) of the ego's lane
         return self._bins_towards(k * lane_width, lane_offset, heading_error)
+
+    def _exploring(self, lane_index: int, lane_count: int, lane_width: float, lane_offset: float) -> bool:
+        """Advance the exploration excursion (start one with probability ``explore_prob``);
+        True if this plan belongs to one."""
+        cfg = self.cfg
+        if self.excursion_left == 0 and cfg.explore_prob > 0.0 and self._rng.random() < cfg.explore_prob:
+            # Room (m) from the ego's centre to each road edge, less the margin; one plan ~ dX.
+            room_left = (lane_index + 0.5) * lane_width - lane_offset - cfg.explore_margin
+            room_right = (lane_count - lane_index - 0.5) * lane_width + lane_offset - cfg.explore_margin
+            choices = []  # (bin, longest excursion that stays on the road)
+            for b, c in enumerate(self.actions.bin_centres):
+                if abs(c) > 1e-9:
+                    room = room_left if c > 0 else room_right
+                    longest = min(cfg.explore_max_steps, int(max(room, 0.0) / (abs(c) * self.actions.dx)))
+                    if longest >= cfg.explore_min_steps:
+                        choices.append((b, longest))
+            if choices:
+                b, longest = choices[int(self._rng.integers(len(choices)))]
+                self.excursion_bin = int(b)
+                self.excursion_left = int(self._rng.integers(cfg.explore_min_steps, longest + 1))
+                self.target_lane = None  # the rules decide afresh once the excursion ends
+        if self.excursion_left == 0:
+            return False
+        self.excursion_left -= 1
+        self.last_reason = (f'exploring: dY {self.actions.bin_centres[self.excursion_bin]:+.1f} m per m '
+                            f'({self.excursion_left} more plans)')
+        return True
 
     def _choose_target(self, lane_index: int, lane_count: int, lane_width: float,
                        lane_offset: float, geo: tuple, slower: np.ndarray) -> tuple[int, str]:

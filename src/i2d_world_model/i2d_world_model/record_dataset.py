@@ -9,8 +9,12 @@ Each run calls the `drive` entry script (`python -m i2d_bringup.drive`) with `--
 already is kept and skipped (rerunning the command fills in what is missing). Planner options are
 passed through to `drive`.
 
-Exploration: `--planner dpa --eta 1` records the DPA's stochastic policy (the paper's data come
-from rollouts of the policy being trained). The rule planner has no noise parameter.
+Exploration: `--planner rule --explore P` makes the rule planner leave its lane on random straight
+lines (an excursion starts with probability P per plan and holds for 3-9 plans, see
+`RulePlanner`): the lane-keeping rules alone plan almost no lateral motion (median |dY| over the
+horizon 0.09 m in data/bags), from which a world model cannot learn what a trajectory does.
+`--planner dpa --eta 1` records the DPA's stochastic policy (the paper's data come from rollouts of
+the policy being trained).
 """
 from __future__ import annotations
 
@@ -34,6 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--random-init', action='store_true', help='--planner dpa: passed to drive')
     p.add_argument('--eta', type=float, default=None,
                    help='--planner dpa: DDIM eta passed to drive (1 = the stochastic, exploring policy)')
+    p.add_argument('--explore', type=float, default=0.0,
+                   help='--planner rule: probability per plan of an exploration excursion (drive --explore)')
     p.add_argument('--camera-size', nargs=2, type=int, metavar=('W', 'H'), default=None, help='passed to drive')
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode (drive)')
     return p.parse_args(argv)
@@ -53,6 +59,8 @@ def drive_command(args: argparse.Namespace, scenario: str, seed: int, bag: Path,
         cmd.append('--random-init')
     if args.eta is not None:
         cmd += ['--eta', str(args.eta)]
+    if args.explore:
+        cmd += ['--explore', str(args.explore)]
     if args.camera_size is not None:
         cmd += ['--camera-size', *map(str, args.camera_size)]
     return cmd
