@@ -20,8 +20,9 @@ Behaviour:
 - No preferred lane: once the way is clear it stays in whatever lane it is in.
 - Exploration (off by default; for recording world-model data): with probability ``explore_prob``
   per plan, an excursion starts: for the next ``explore_min_steps`` .. ``explore_max_steps`` plans
-  (drawn uniformly) every plan is one random non-zero dY bin held over all H steps, a straight line
-  at a random angle. Only lines that keep ``explore_margin`` from the road's edge over the
+  (drawn uniformly) every plan is the straight line that crosses the lanes at one random slope
+  (a non-zero bin's dY per m, in the lane's frame), expressed in ``base_link``: one bin held over
+  all H steps, ``tan(atan(slope) - heading_error)``. Only lines that keep ``explore_margin`` from the road's edge over the
   excursion (about 1 m of travel per plan) are drawn, so exploring rarely ends an episode. The plans of one excursion agree with each other, so the frames that follow a
   plan really show the motion it asks for (a world model learns what a trajectory does from them);
   afterwards the rules steer back to a lane. Draws come from a generator seeded by
@@ -147,8 +148,8 @@ class RulePlanner:
         """Why the last plan chose its lane (for logs)."""
         self.excursion_left: int = 0
         """Plans left in the exploration excursion in progress (0 = none)."""
-        self.excursion_bin: int = self.actions.zero_bin
-        """The dY bin the excursion in progress holds."""
+        self.excursion_slope: float = 0.0
+        """Lateral slope (m per m along the lane, + = left) of the excursion in progress."""
 
     # --------------------------------------------------------------- traffic
     def _lane_frame(self, traffic: np.ndarray, lane_offset: float, heading_error: float,
@@ -249,7 +250,8 @@ class RulePlanner:
         # lane rather than an exception: the lane geometry is taken at a bounded angle.
         heading_error = min(max(heading_error, -MAX_HEADING_ERROR), MAX_HEADING_ERROR)
         if self._exploring(lane_index, lane_count, lane_width, lane_offset):
-            return np.full(self.actions.horizon, self.excursion_bin, dtype=np.int64)
+            dy = math.tan(math.atan(self.excursion_slope) - heading_error) * self.actions.dx
+            return np.full(self.actions.horizon, int(self.actions.dy_to_bins(dy)), dtype=np.int64)
         tr, slower = self._clean_traffic(traffic, traffic_speed)
         geo = self._lane_frame(tr, lane_offset, heading_error, lane_width)
 
@@ -275,13 +277,13 @@ class RulePlanner:
                         choices.append((b, longest))
             if choices:
                 b, longest = choices[int(self._rng.integers(len(choices)))]
-                self.excursion_bin = int(b)
+                self.excursion_slope = float(self.actions.bin_centres[b] / self.actions.dx)
                 self.excursion_left = int(self._rng.integers(cfg.explore_min_steps, longest + 1))
                 self.target_lane = None  # the rules decide afresh once the excursion ends
         if self.excursion_left == 0:
             return False
         self.excursion_left -= 1
-        self.last_reason = (f'exploring: dY {self.actions.bin_centres[self.excursion_bin]:+.1f} m per m '
+        self.last_reason = (f'exploring: a line at {self.excursion_slope:+.1f} m per m across the lanes '
                             f'({self.excursion_left} more plans)')
         return True
 
