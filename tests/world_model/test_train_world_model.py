@@ -100,3 +100,25 @@ def test_torchrun_two_processes_keep_identical_parameters(bags, tmp_path):
     assert len(set(ranks['parameter_sha1'])) == 1
     assert 'world size 2' in proc.stdout
     assert [int(r['step']) for r in rows(out / 'log.csv')] == [1, 2, 3]  # rank 0 alone writes
+
+
+def test_init_from_starts_from_the_given_weights(bags, tmp_path, capsys):
+    first, second = tmp_path / 'first', tmp_path / 'second'
+    assert T.main(common(bags, first, 2) + ['--eval-every', '100']) == 0
+    # lr 0: the weights stay the ones loaded, so the new run's model equals the first one's
+    assert T.main(common(bags, second, 1) + ['--eval-every', '100', '--lr', '0',
+                                             '--init-from', str(first / 'model.pt')]) == 0
+    assert 'weights initialised from' in capsys.readouterr().out
+    a = DiffDreamer.load(first / 'model.pt').state_dict()
+    b = DiffDreamer.load(second / 'model.pt').state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert torch.load(second / 'train_state.pt', weights_only=True)['step'] == 1
+    # the other model's checkpoint, or a file that is no checkpoint, is refused with the reason
+    with pytest.raises(SystemExit, match='init-from'):
+        T.main(common(bags, tmp_path / 'ar', 1) + ['--model', 'autoregressive',
+                                                   '--init-from', str(first / 'model.pt')])
+    junk = tmp_path / 'junk.pt'
+    junk.write_bytes(b'not a checkpoint')
+    with pytest.raises(SystemExit, match='init-from'):
+        T.main(common(bags, tmp_path / 'j', 1) + ['--init-from', str(junk)])

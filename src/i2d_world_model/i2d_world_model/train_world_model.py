@@ -107,6 +107,9 @@ class Args:
     earns ~11, so from a zero bias the reward term would dominate the loss for thousands of steps)."""
     resume: bool = False
     """Continue from <out>/train_state.pt (model, optimizer, step, RNG)."""
+    init_from: str = ''
+    """Fresh runs: start from the weights of this model.pt (same --model and --preset; e.g. to
+    fine-tune on new data), with a new optimizer at step 0 ('' = a random init; --resume wins)."""
 
 
 def parse_args(argv=None) -> Args:
@@ -381,6 +384,14 @@ def main(argv=None) -> int:
         step, epoch, epoch_pos = int(st['step']), int(st['epoch']), int(st.get('epoch_pos', 0))
         set_rng_state(st['rng'][rank] if isinstance(st['rng'], list) and rank < len(st['rng']) else st['rng'][0])
         say(f'resumed from {state_path} at step {step}')
+    elif args.init_from:
+        from .checkpoint import CheckpointError
+        try:
+            model.load_weights(args.init_from, map_location=device)
+        except (CheckpointError, OSError) as exc:
+            raise SystemExit(f'train_world_model: --init-from: {exc}') from exc
+        say(f'weights initialised from {args.init_from}')
+        torch.manual_seed(args.seed + 1000 * rank)
     else:
         if args.reward_bias_init:
             r_mean = float(np.mean([train.steps[b].rewards[t:t + cfg.horizon] for b, t in train.index]))
