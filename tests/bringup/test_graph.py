@@ -218,8 +218,14 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     assert not pids_alive, f'processes left running: {pids_alive}'
     # The recorder closed its bag on the way down: it is complete and readable.
     bag = read_bag(tmp_path / 'bag')
-    steps = [s.step for s in bag['sim/status']]
-    assert steps and steps == list(range(len(steps))), steps[:20]
+    # every tick of every episode driven so far, in order (the signal may come in any episode)
+    by_episode: dict[int, list[int]] = {}
+    for s in bag['sim/status']:
+        by_episode.setdefault(s.episode, []).append(s.step)
+    assert by_episode, 'no sim/status recorded'
+    for episode, steps in by_episode.items():
+        assert steps == list(range(len(steps))), (episode, steps[:20])
+    assert list(by_episode) == sorted(by_episode)
     assert logs.is_dir()
 
 

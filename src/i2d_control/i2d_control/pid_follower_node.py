@@ -27,6 +27,7 @@ from i2d_common.geometry import quaternion_to_yaw
 from i2d_common.node_main import spin_node
 from i2d_common.params import ParamSpec, declare, validate_update
 from i2d_common.stamps import StampPairer, stamp_to_ns
+from i2d_common.throttle import Throttle
 from i2d_interfaces.msg import StepStatus
 
 from .path_tracking import FollowerConfig, PathFollower, validate_path
@@ -81,6 +82,8 @@ class PidFollowerNode(Node):
         self._pending: tuple[int, Odometry, StepStatus, float] | None = None
         self._last_stamp: int | None = None
         self.rejected = 0
+        # Per-tick warnings go through cheap gates (rclpy's own throttle costs ~0.2 ms per call).
+        self._warn_reject, self._warn_wait, self._warn_hold = Throttle(1.0), Throttle(2.0), Throttle(2.0)
         self.get_logger().info(f'pid_follower ready: target {self.cfg.target_speed:.3f} m/s, lockstep={self.lockstep}')
 
     # ---------------------------------------------------------------- inputs
@@ -99,7 +102,8 @@ class PidFollowerNode(Node):
 
     def _reject(self, reason: str) -> None:
         self.rejected += 1
-        self.get_logger().warning(f'plan rejected: {reason}', throttle_duration_sec=1.0)
+        if self._warn_reject():
+            self.get_logger().warning(f'plan rejected: {reason}')
 
     def _on_tick(self, stamp: int, msgs: dict) -> None:
         odom, status = msgs['odom'], msgs['status']
@@ -124,8 +128,8 @@ class PidFollowerNode(Node):
         if self._pending is not None and time.monotonic() - self._pending[3] > self.plan_wait_timeout:
             stamp, odom, status, _ = self._pending
             self._pending = None
-            self.get_logger().warning('due plan did not arrive in time; answering with the last one',
-                                      throttle_duration_sec=2.0)
+            if self._warn_wait():
+                self.get_logger().warning('due plan did not arrive in time; answering with the last one')
             self._answer(stamp, odom, status)
 
     # ---------------------------------------------------------------- output
@@ -146,8 +150,8 @@ class PidFollowerNode(Node):
         if fresh is not None:
             v_cmd, w_cmd = self.follower.follow_plan(fresh[0], fresh[1], pose_now, speed, dt)
         else:
-            if status.step > 0 or self._plan is not None:
-                self.get_logger().warning('no fresh plan: holding the lane', throttle_duration_sec=2.0)
+            if (status.step > 0 or self._plan is not None) and self._warn_hold():
+                self.get_logger().warning('no fresh plan: holding the lane')
             v_cmd, w_cmd = self.follower.hold_lane(status.lane_offset, status.heading_error, speed, dt)
         msg = TwistStamped()
         msg.header.stamp = odom.header.stamp

@@ -5,8 +5,11 @@ Publishes per 20 Hz tick, all with the tick's simulation stamp: ``camera/image_r
 on policy steps (``plan_due`` ticks) also ``sim/traffic`` (ground-truth poses of the other
 vehicles in base_link, for the privileged rule-based planner, which plans only then). A topic
 without subscribers is skipped (its message is not even built) except ``sim/status``; a node that
-must see an episode from its first tick is named in ``required_subscribers``. Subscribes ``cmd`` (TwistStamped: speed, yaw rate) and ``plan`` (its first dY is the
-action in effect, the reward's |dY| term). Serves ``sim/reset``.
+must see an episode from its first tick is named in ``required_subscribers``. Within a tick the
+camera goes out after ``sim/status`` (it is rendered while the follower computes its answer), except
+on an episode's final tick, where ``sim/status`` is last (``_publish_tick``). Subscribes ``cmd``
+(TwistStamped: speed, yaw rate) and ``plan`` (its first dY is the action in effect, the reward's
+|dY| term). Serves ``sim/reset``.
 
 Modes (INTERFACES.md):
 - ``lockstep``: after publishing tick t the bridge waits until the ``cmd`` stamped t has arrived
@@ -41,6 +44,7 @@ from i2d_common.image import numpy_to_image
 from i2d_common.node_main import spin_node
 from i2d_common.params import ParamSpec, declare
 from i2d_common.stamps import ns_to_stamp, stamp_to_ns
+from i2d_common.throttle import Throttle
 from i2d_interfaces.msg import StepStatus
 from i2d_interfaces.srv import ResetEpisode
 
@@ -128,6 +132,7 @@ class SimBridgeNode(Node):
         self.delta_y = 0.0              # first dY of the latest valid plan
         # Lockstep bookkeeping for the tick being answered.
         self._awaiting: int | None = None
+        self._warn_bad_cmd = Throttle(2.0)
         self._need_plan = False
         self._have_cmd = False
         self._have_plan = False
@@ -195,7 +200,8 @@ class SimBridgeNode(Node):
     def _on_cmd(self, msg: TwistStamped) -> None:
         speed, yaw_rate = float(msg.twist.linear.x), float(msg.twist.angular.z)
         if not (math.isfinite(speed) and math.isfinite(yaw_rate)):
-            self.get_logger().warning('cmd with NaN/inf ignored', throttle_duration_sec=2.0)
+            if self._warn_bad_cmd():  # (rclpy's own throttle costs ~0.2 ms per call)
+                self.get_logger().warning('cmd with NaN/inf ignored')
             return
         self.cmd = (speed, yaw_rate)
         if self._awaiting is not None and stamp_to_ns(msg.header.stamp) == self._awaiting:
@@ -236,15 +242,24 @@ class SimBridgeNode(Node):
 
     def _advance(self) -> None:
         self._awaiting = None
-        frame, status = self.env.step(self.cmd[0], self.cmd[1], delta_y=self.delta_y)
+        _, status = self.env.step(self.cmd[0], self.cmd[1], delta_y=self.delta_y, render=False)
         self.sim_ns += int(round(self.env.config.dt * 1e9))
-        self._publish_tick(frame, status)
+        self._publish_tick(None, status)  # the frame is rendered there, after sim/status
 
     @property
     def env_step(self) -> int:
         return self._last_step
 
-    def _publish_tick(self, frame: np.ndarray, status: TickStatus) -> None:
+    def _publish_tick(self, frame: np.ndarray | None, status: TickStatus) -> None:
+        """Publish tick ``status`` (``frame``: its camera frame, or None to render it here).
+
+        Order: odom, sim/traffic, clock, then sim/status, then the camera: the follower (which
+        answers odom + status) computes its cmd on the other core while this process renders and
+        sends the frame (~1.2 ms of the ~3 ms tick, docs/benchmarks/bridge.md). Readers that need
+        the frame pair it with the status by stamp. On the final tick of an episode the camera
+        goes first and sim/status last: whoever stops on the final status (``drive``) has every
+        message of the episode already published.
+        """
         stamp = ns_to_stamp(self.sim_ns)
         self._last_step = status.step
         ended = status.terminated or status.truncated
@@ -254,24 +269,20 @@ class SimBridgeNode(Node):
             self._need_plan = status.plan_due and self.wait_for_plan
             self._have_cmd = self._have_plan = False
             self._published_wall = time.monotonic()
-        # sim/status goes last: it marks the tick as complete. Whoever reacts to it (drive stops
-        # the stack on the final one) has every other message of the tick already published.
-        # A message nobody subscribes to is not built (each publish costs ~0.3 ms in rclpy,
+        # A message nobody subscribes to is not built (each publish costs ~0.2-0.3 ms in rclpy,
         # docs/benchmarks/bridge.md); with the rule planner and no recorder nothing reads the camera.
+        # The frame is rendered either way (the simulator's tick is the same whoever listens).
         if _read(self.pub_odom):
             self.pub_odom.publish(_odometry(self.env, stamp))
         if status.plan_due and _read(self.pub_traffic):  # its readers plan only on policy steps
             self.pub_traffic.publish(_traffic(self.env, stamp))
-        header = Header(stamp=stamp, frame_id='camera')
-        if _read(self.pub_image):
-            self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
-        if _read(self.pub_info):
-            info = self._camera_info
-            info.header = header
-            self.pub_info.publish(info)
         if _read(self.pub_clock):
             self.pub_clock.publish(Clock(clock=stamp))
+        if ended:
+            self._publish_camera(frame, stamp)
         self.pub_status.publish(_status_msg(status, stamp, self.episode, self.timeouts))
+        if not ended:
+            self._publish_camera(frame, stamp)
         if ended:
             self.get_logger().info(
                 f'episode {self.episode} ended ({status.end_reason}) at step {status.step}: '
@@ -279,6 +290,18 @@ class SimBridgeNode(Node):
                 f'infractions {status.infractions}')
             if self.auto_reset:
                 self._start_episode(None, self.seed + 1)
+
+    def _publish_camera(self, frame: np.ndarray | None, stamp: Time) -> None:
+        """Render the tick's frame if not given, and send it with its camera_info."""
+        if frame is None:
+            frame = self.env.render()
+        header = Header(stamp=stamp, frame_id='camera')
+        if _read(self.pub_image):
+            self.pub_image.publish(numpy_to_image(frame, 'rgb8', header))
+        if _read(self.pub_info):
+            info = self._camera_info
+            info.header = header
+            self.pub_info.publish(info)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         for p in params:
