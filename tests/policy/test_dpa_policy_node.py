@@ -1,6 +1,7 @@
 """dpa_policy: the core (DPAPlanner) and the node in-process, on a tiny actor checkpoint."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -58,6 +59,29 @@ def test_every_fast_path_plans_what_predict_action_samples(tiny_checkpoint, eta)
         assert set(planner.timings) == {'push', 'state', 'sample'}
     plan = planner.plan(frames[0], 0)
     assert plan.waypoints.shape == (9, 2) and np.allclose(plan.waypoints[:, 0], np.arange(1, 10))
+
+
+def test_encoder_threads_apply_to_the_encoder_only_and_plan_the_same(tiny_checkpoint):
+    actor = DiffusionPolicyActor.from_checkpoint(tiny_checkpoint).eval()
+    torch.set_num_threads(1)
+    one = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=1, encoder_threads=1, warmup=0), actor=actor)
+    two = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=1, encoder_threads=2, warmup=0), actor=actor)
+    assert two.encoder_threads == min(2, os.cpu_count())
+    seen = []
+    real_set = torch.set_num_threads
+    try:  # record what the planner asks for around the encoder
+        torch.set_num_threads = lambda n: (seen.append(n), real_set(n))[1]
+        for t in range(3):
+            a, b = one.plan(frame(t), seed=t), two.plan(frame(t), seed=t)
+            assert np.array_equal(a.bins, b.bins)
+            assert torch.allclose(one.state(), two.state(), atol=1e-4)
+    finally:
+        torch.set_num_threads = real_set
+    assert torch.get_num_threads() == 1  # the sampler's count is restored after the encoder
+    if two.encoder_threads > 1:
+        assert seen[:4] == [2, 1, 2, 1]  # push, then state: each switched there and back
+    with pytest.raises(PlannerSetupError, match='encoder_threads'):
+        DPAPlannerConfig(encoder_threads=-1)
 
 
 def test_random_init_and_denoising_step_override():

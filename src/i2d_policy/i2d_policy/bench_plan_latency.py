@@ -128,31 +128,36 @@ def in_core(args, log: Callable[[str], None]) -> tuple[list[Variant], dict[str, 
                             'setup_s': {}}
     variants = []
     for name in args.paths:
-        if name == 'naive':
-            variants.append(Variant('naive', naive_actor=actor, threads=args.threads))
-            continue
-        if name == 'compiled':
+        for enc in args.encoder_threads:
+            label = name if len(args.encoder_threads) == 1 else f'{name}_enc{enc}'
+            if name == 'naive':
+                if enc == args.encoder_threads[0]:  # predict_action: one thread count throughout
+                    variants.append(Variant('naive', naive_actor=actor, threads=args.threads))
+                continue
+            cfg = DPAPlannerConfig(fast_path='traced' if name == 'compiled' else name, threads=args.threads,
+                                   encoder_threads=enc, warmup=3)
             t0 = time.perf_counter()
-            eps = CompiledEpsNet(actor.unet)
-            planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=args.threads, warmup=3),
-                                 actor=actor, eps_net=eps)
-            info['setup_s'][name] = time.perf_counter() - t0
-        else:
-            planner = DPAPlanner(DPAPlannerConfig(fast_path=name, threads=args.threads, warmup=3), actor=actor)
-            info['setup_s'][name] = planner.setup_seconds
-        log(f'  {name}: set up in {info["setup_s"][name]:.1f} s')
-        variants.append(Variant(name, planner=planner, threads=args.threads))
+            if name == 'compiled':
+                planner = DPAPlanner(cfg, actor=actor, eps_net=CompiledEpsNet(actor.unet))
+                info['setup_s'][label] = time.perf_counter() - t0
+            else:
+                planner = DPAPlanner(cfg, actor=actor)
+                info['setup_s'][label] = planner.setup_seconds
+            log(f'  {label}: set up in {info["setup_s"][label]:.1f} s')
+            variants.append(Variant(label, planner=planner, threads=args.threads))
     if args.diffuser_unet:
         from .dpa import DPAConfig, DiffusionPolicyActor
         from .unet1d import UNet1DConfig
         torch.manual_seed(0)
         big = DiffusionPolicyActor(DPAConfig(unet=UNet1DConfig(blocks_per_level=2, mid_blocks=2),
                                              diffusion=actor.sampler.cfg)).eval()
-        planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=args.threads, warmup=3), actor=big)
+        planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=args.threads,
+                                              encoder_threads=args.encoder_threads[0], warmup=3), actor=big)
         info['setup_s']['traced_diffuser_unet'] = planner.setup_seconds
         variants.append(Variant('traced_diffuser_unet', planner=planner, threads=args.threads))
     for n in args.thread_variants:
-        planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=n, warmup=3), actor=actor)
+        planner = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=n, encoder_threads=0, warmup=3),
+                             actor=actor)
         info['setup_s'][f'traced_{n}threads'] = planner.setup_seconds
         variants.append(Variant(f'traced_{n}threads', planner=planner, threads=n))
         torch.set_num_threads(args.threads)
@@ -209,9 +214,10 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
     procs, logs = {}, {}
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
-    for name in args.ros_paths:
+    for path, enc in [(p, e) for p in args.ros_paths for e in args.encoder_threads]:
+        name = path if len(args.encoder_threads) == 1 else f'{path}_enc{enc}'
         cmd = [sys.executable, '-m', 'i2d_policy.dpa_policy_node', '--ros-args', '-r', f'__ns:=/{name}',
-               '-p', f'fast_path:={name}', '-p', f'threads:={args.threads}',
+               '-p', f'fast_path:={path}', '-p', f'threads:={args.threads}', '-p', f'encoder_threads:={enc}',
                '-p', f'denoising_steps:={args.steps}', '-p', 'device:=cpu']
         cmd += ['-p', f'checkpoint:={args.checkpoint}'] if args.checkpoint else ['-p', 'allow_random_init:=true']
         logs[name] = open(log_dir / f'dpa_policy_{name}.log', 'wb')
@@ -310,7 +316,10 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument('--plans', type=int, default=200, help='timed plans per variant')
     ap.add_argument('--steps', type=int, default=50, help='K, denoising steps')
-    ap.add_argument('--threads', type=int, default=1, help='torch intra-op threads')
+    ap.add_argument('--threads', type=int, default=1, help='torch intra-op threads (the sampler)')
+    ap.add_argument('--encoder-threads', type=int, nargs='+', default=[DPAPlannerConfig.encoder_threads],
+                    help='torch threads of the state encoder (DPAPlannerConfig.encoder_threads); several '
+                         'values: each variant and node once per value, named <path>_enc<n>')
     ap.add_argument('--checkpoint', default='', help='a DPA checkpoint (default: random-init paper-size actor)')
     ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled'],
                     choices=('naive', 'compiled') + FAST_PATHS, help='in-core variants')
@@ -334,12 +343,14 @@ def main(argv: list[str] | None = None) -> int:
         print(msg, flush=True)
 
     started = _dt.datetime.now().astimezone()
-    log(f'bench_plan_latency: {args.plans} plans per variant, K={args.steps}, {args.threads} thread(s), '
+    log(f'bench_plan_latency: {args.plans} plans per variant, K={args.steps}, {args.threads} thread(s) '
+        f'(encoder {"/".join(map(str, args.encoder_threads))}), '
         f'load {loadavg()}')
     variants, info = in_core(args, log)
     ref = 'eager' if any(v.name == 'eager' for v in variants) else variants[0].name
     lines = [f'In-core, {args.plans} plans per variant, round-robin; {info["source"]}; K={info["K"]}, '
-             f'P={info["P"]}, {info["image"][1]}x{info["image"][0]} rgb8; {args.threads} torch thread(s). '
+             f'P={info["P"]}, {info["image"][1]}x{info["image"][0]} rgb8; {args.threads} torch thread(s) in the sampler, '
+             f'{"/".join(map(str, args.encoder_threads))} in the state encoder. '
              f'Load (1/5/15 min) before {info["load_before"]}, after {info["load_after"]}.', '',
              'Milliseconds; stage cells are p50 / p99.', ''] + core_table(variants, ref)
     lines += ['', 'Set-up time per variant (tracing, warm-up): '
@@ -349,11 +360,12 @@ def main(argv: list[str] | None = None) -> int:
     ros_lines: list[str] = []
     if args.ros:
         times, rinfo = through_ros(args, log)
-        ref_p50 = percentiles(times[args.ros_paths[0]])[0]
+        ref_name = next(iter(times))
+        ref_p50 = percentiles(times[ref_name])[0]
         ros_lines = [f'Through ROS: Image + StepStatus published -> Path received, {args.plans} requests per '
                      f'node process (after {args.ros_warmup} untimed), alternating; '
                      f'load before {rinfo["load_before"]}, after {rinfo["load_after"]}.', '',
-                     f'| node fast_path | p50 | p99 | mean | vs {args.ros_paths[0]} (p50) |', '|---|---|---|---|---|']
+                     f'| node fast_path | p50 | p99 | mean | vs {ref_name} (p50) |', '|---|---|---|---|---|']
         for name, t in times.items():
             p50, p99, mean = percentiles(t)
             ros_lines.append(f'| `{name}` | **{p50:.1f}** | {p99:.1f} | {mean:.1f} | {p50 / ref_p50:.2f}x |')

@@ -44,6 +44,7 @@ benchmark and ``multimodality`` too) above the thin node (:class:`DPAPolicyNode`
 from __future__ import annotations
 
 import contextlib
+import os
 import dataclasses
 import time
 import warnings
@@ -113,8 +114,13 @@ class DPAPlannerConfig:
     fast_path: str = 'traced'
     """One of :data:`FAST_PATHS`."""
     threads: int = 1
-    """torch intra-op threads (0 = leave torch's default). Batch-1 inference is per-op overhead
-    bound: one thread is faster than two on a 2-core machine shared with the simulator."""
+    """torch intra-op threads of the sampler (0 = leave torch's default). The U-Net's batch-1
+    steps are per-op overhead bound: a second thread does not make them faster."""
+    encoder_threads: int = 2
+    """torch intra-op threads while the state encoder runs (the backbone's convolutions and the
+    transformer's 50 MB of matrix products, which two threads run 1.3x / 2x faster here;
+    docs/benchmarks/dpa_latency.md), at most the machine's cores; 0 = the same as ``threads``.
+    In lockstep the rest of the graph waits for the plan, so the cores are free then."""
     warmup: int = 2
     """Dummy plans run at start, so the first real plan does not pay the graphs' first runs."""
     random_init_seed: int = 0
@@ -133,8 +139,8 @@ class DPAPlannerConfig:
             problems.append(f'image_size must be (height, width) >= 0, got {self.image_size}')
         if not (np.isfinite(self.eta) and 0.0 <= self.eta <= 1.0):
             problems.append(f'eta must be in [0, 1], got {self.eta}')
-        if self.threads < 0 or self.warmup < 0:
-            problems.append('threads and warmup must be >= 0')
+        if self.threads < 0 or self.encoder_threads < 0 or self.warmup < 0:
+            problems.append('threads, encoder_threads and warmup must be >= 0')
         if problems:
             raise PlannerSetupError('; '.join(problems))
 
@@ -347,6 +353,9 @@ class DPAPlanner:
         self._log = log or (lambda msg: None)
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
+        self.threads = torch.get_num_threads()
+        self.encoder_threads = (min(cfg.encoder_threads, os.cpu_count() or 1) if cfg.encoder_threads > 0
+                                else self.threads)
         self.device = resolve_device(cfg.device) if actor is None else actor.device
         if actor is None:
             actor, self.source = build_actor(cfg, self.device)
@@ -418,7 +427,7 @@ class DPAPlanner:
     def describe(self) -> str:
         h, w = self.image_size
         return (f'{self.source}; K={self.n_steps}, P={self.context_length}, {w}x{h}, eta {self.eta:g}, '
-                f'{self.fast_path}, {self.device}, {torch.get_num_threads()} thread(s)')
+                f'{self.fast_path}, {self.device}, {self.threads} thread(s), encoder {self.encoder_threads}')
 
     # -------------------------------------------------------------- planning
     def reset(self) -> None:
@@ -428,15 +437,17 @@ class DPAPlanner:
     def push(self, frame: np.ndarray) -> None:
         """Add the newest planning frame, (H, W, 3) uint8 rgb (one backbone pass)."""
         t0 = time.perf_counter()
-        self.context.push(frame)
-        self._sync()
+        with self._encoder_threads():
+            self.context.push(frame)
+            self._sync()
         self.timings['push'] = (time.perf_counter() - t0) * 1e3
 
     def state(self) -> torch.Tensor:
         """s_t (1, state_dim) of the current context (transformer + MLP)."""
         t0 = time.perf_counter()
-        s = self.context.state()
-        self._sync()
+        with self._encoder_threads():
+            s = self.context.state()
+            self._sync()
         self.timings['state'] = (time.perf_counter() - t0) * 1e3
         return s
 
@@ -473,6 +484,18 @@ class DPAPlanner:
         self.push(frame)
         bins = self.sample(self.state(), seed)
         return Plan(bins=bins, waypoints=self.action_space.bins_to_waypoints(bins))
+
+    @contextlib.contextmanager
+    def _encoder_threads(self):
+        """torch runs with ``encoder_threads`` inside, ``threads`` again after (~30 us a switch)."""
+        if self.device.type != 'cpu' or self.encoder_threads == self.threads:
+            yield
+            return
+        torch.set_num_threads(self.encoder_threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(self.threads)
 
     def _sync(self) -> None:
         if self.device.type == 'cuda':
@@ -532,14 +555,16 @@ PARAMS = (
     ParamSpec('replan_period', "period mode: seconds of frame stamps between plans, which is also the "
               'spacing of the context frames (the policy step)', (0.01, 60.0)),
     ParamSpec('fast_path', f'inference path, one of {FAST_PATHS} (docs/benchmarks/dpa_latency.md)', read_only=True),
-    ParamSpec('threads', "torch intra-op threads; 0 = torch's default", (0, 64), True),
+    ParamSpec('threads', "torch intra-op threads of the sampler; 0 = torch's default", (0, 64), True),
+    ParamSpec('encoder_threads', 'torch intra-op threads of the state encoder (at most the cores); '
+              "0 = as 'threads'", (0, 64), True),
 )
 
 DEFAULTS: dict[str, Any] = {
     'checkpoint': '', 'allow_random_init': False, 'denoising_steps': 0, 'context_length': -1,
     'image_width': 0, 'image_height': 0, 'seed': 0, 'device': 'auto', 'eta': 0.0,
     'replan_mode': 'status', 'replan_period': 0.5, 'fast_path': DPAPlannerConfig.fast_path,
-    'threads': DPAPlannerConfig.threads,
+    'threads': DPAPlannerConfig.threads, 'encoder_threads': DPAPlannerConfig.encoder_threads,
 }
 
 
@@ -564,7 +589,8 @@ class DPAPolicyNode(Node):
             checkpoint=p['checkpoint'], allow_random_init=bool(p['allow_random_init']),
             denoising_steps=int(p['denoising_steps']), context_length=int(p['context_length']),
             image_size=(int(p['image_height']), int(p['image_width'])), seed=self.seed,
-            device=p['device'], eta=float(p['eta']), fast_path=p['fast_path'], threads=int(p['threads']))
+            device=p['device'], eta=float(p['eta']), fast_path=p['fast_path'], threads=int(p['threads']),
+            encoder_threads=int(p['encoder_threads']))
         t0 = time.perf_counter()
         self.planner = DPAPlanner(cfg, log=lambda m: self.get_logger().warning(m))
         if cfg.denoising_steps and cfg.denoising_steps != self.planner.actor.cfg.diffusion.n_steps:
@@ -579,6 +605,8 @@ class DPAPolicyNode(Node):
         """Planning frames skipped (bad encoding or size, truncated data, a failed plan)."""
         self.last_timings: dict[str, float] = {}
         """Stage times (ms) of the last plan: decode, push, state, sample, convert, publish, total."""
+        self._recent_totals: list[float] = []
+        """In-node plan times (ms) since the last timing log line (one every TIMING_LOG_PLANS)."""
         self._episode: int | None = None
         self.pub_plan = self.create_publisher(PathMsg, 'plan', QOS)
         if self.replan_mode == 'status':
@@ -654,7 +682,18 @@ class DPAPolicyNode(Node):
         self.last_timings = {'decode': (t1 - t0) * 1e3, **self.planner.timings,
                              'convert': (t3 - t2) * 1e3, 'publish': (t4 - t3) * 1e3,
                              'total': (t4 - t0) * 1e3}
+        self._recent_totals.append(self.last_timings['total'])
+        if len(self._recent_totals) >= TIMING_LOG_PLANS:
+            t = np.sort(self._recent_totals)
+            self.get_logger().info(
+                f'{self.plans} plans; in-node plan time of the last {len(t)}: p50 {np.median(t):.1f} ms, '
+                f'p99 {t[min(len(t) - 1, int(0.99 * len(t)))]:.1f} ms (frame decode to Path published)')
+            self._recent_totals.clear()
         return True
+
+
+TIMING_LOG_PLANS = 100
+"""The node logs its in-node plan time p50 / p99 once per this many plans."""
 
 
 def plan_to_path(actions: ActionSpace, bins: np.ndarray, stamp) -> PathMsg:
