@@ -83,6 +83,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--explore', type=float, default=0.0,
                    help='--planner rule: probability per plan of an exploration excursion (a random '
                         'straight line held for a few plans, seeded by --seed; for world-model data)')
+    p.add_argument('--explore-steps', type=int, nargs=2, metavar=('MIN', 'MAX'), default=None,
+                   help='--explore: plans an excursion lasts, drawn in [MIN, MAX] (default: RulePlannerConfig)')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
@@ -101,6 +103,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error('--explore applies to --planner rule only (the DPA explores with --eta)')
     if not 0.0 <= args.explore <= 1.0:
         p.error(f'--explore must be in [0, 1], got {args.explore}')
+    if args.explore_steps is not None and not 1 <= args.explore_steps[0] <= args.explore_steps[1]:
+        p.error(f'--explore-steps needs 1 <= MIN <= MAX, got {args.explore_steps}')
     if not 0.0 <= args.eta <= 1.0:
         p.error(f'--eta must be in [0, 1], got {args.eta}')
     if args.checkpoint is not None and args.random_init:
@@ -136,6 +140,8 @@ def planner_spec(args) -> NodeSpec:
     params = {'use_sim_time': True}
     if args.explore > 0.0:
         params.update(explore_prob=float(args.explore), explore_seed=int(args.seed))
+        if args.explore_steps is not None:
+            params.update(explore_min_steps=int(args.explore_steps[0]), explore_max_steps=int(args.explore_steps[1]))
     return NodeSpec('i2d_policy', 'rule_planner', parameters=params)
 
 

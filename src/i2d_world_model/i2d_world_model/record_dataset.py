@@ -40,6 +40,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='--planner dpa: DDIM eta passed to drive (1 = the stochastic, exploring policy)')
     p.add_argument('--explore', type=float, default=0.0,
                    help='--planner rule: probability per plan of an exploration excursion (drive --explore)')
+    p.add_argument('--explore-steps', type=int, nargs=2, metavar=('MIN', 'MAX'), default=None,
+                   help='--explore: plans an excursion lasts (drive --explore-steps)')
     p.add_argument('--camera-size', nargs=2, type=int, metavar=('W', 'H'), default=None, help='passed to drive')
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode (drive)')
     return p.parse_args(argv)
@@ -61,6 +63,8 @@ def drive_command(args: argparse.Namespace, scenario: str, seed: int, bag: Path,
         cmd += ['--eta', str(args.eta)]
     if args.explore:
         cmd += ['--explore', str(args.explore)]
+        if args.explore_steps is not None:
+            cmd += ['--explore-steps', *map(str, args.explore_steps)]
     if args.camera_size is not None:
         cmd += ['--camera-size', *map(str, args.camera_size)]
     return cmd
