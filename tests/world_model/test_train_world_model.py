@@ -122,3 +122,12 @@ def test_init_from_starts_from_the_given_weights(bags, tmp_path, capsys):
     junk.write_bytes(b'not a checkpoint')
     with pytest.raises(SystemExit, match='init-from'):
         T.main(common(bags, tmp_path / 'j', 1) + ['--init-from', str(junk)])
+
+
+def test_traj_dropout_is_set_and_saved(bags, tmp_path):
+    out = tmp_path / 'drop'
+    assert T.main(common(bags, out, 1) + ['--eval-every', '100', '--traj-dropout', '0.2']) == 0
+    model = DiffDreamer.load(out / 'model.pt')
+    assert model.config.trajectory.dropout == 0.2 and model.traj_embed.dropout == 0.2
+    with pytest.raises(SystemExit, match='traj-dropout'):
+        T.main(common(bags, tmp_path / 'bad', 1) + ['--traj-dropout', '1.5'])

@@ -302,6 +302,9 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--batch', type=int, default=4)
     ap.add_argument('--threads', type=int, default=0, help='torch threads (0 = default)')
+    ap.add_argument('--guidance', type=float, default=None,
+                    help="DiffDreamer's classifier-free guidance scale on the trajectory (edm.guidance_scale; "
+                         "default: the checkpoint's; > 1 needs a model trained with trajectory dropout, 2x cost)")
     ap.add_argument('--no-copy-last', action='store_true',
                     help="leave out the 'copy_last' reference (the last context frame as every future frame)")
     args = ap.parse_args(argv)
@@ -312,7 +315,12 @@ def main(argv=None) -> int:
 
     models = []
     if args.checkpoint:
-        models.append(('diffdreamer', DiffDreamer.load(args.checkpoint).eval()))
+        dd = DiffDreamer.load(args.checkpoint).eval()
+        if args.guidance is not None:
+            import dataclasses
+            dd.config = dataclasses.replace(dd.config, edm=dataclasses.replace(dd.config.edm,
+                                                                              guidance_scale=float(args.guidance)))
+        models.append(('diffdreamer', dd))
     if args.baseline:
         models.append(('autoregressive', AutoregressiveWorldModel.load(args.baseline).eval()))
     if not models:

@@ -107,6 +107,9 @@ class Args:
     earns ~11, so from a zero bias the reward term would dominate the loss for thousands of steps)."""
     resume: bool = False
     """Continue from <out>/train_state.pt (model, optimizer, step, RNG)."""
+    traj_dropout: float = -1.0
+    """Probability of training a clip without its trajectory (what classifier-free guidance,
+    edm.guidance_scale > 1, needs); < 0 = the preset's trajectory.dropout."""
     init_from: str = ''
     """Fresh runs: start from the weights of this model.pt (same --model and --preset; e.g. to
     fine-tune on new data), with a new optimizer at step 0 ('' = a random init; --resume wins)."""
@@ -352,6 +355,10 @@ def main(argv=None) -> int:
             print(f'train_world_model: {msg}', flush=True)
 
     cfg = getattr(C, args.preset)()
+    if args.traj_dropout >= 0:
+        if not args.traj_dropout < 1:
+            raise SystemExit(f'train_world_model: --traj-dropout must be in [0, 1), got {args.traj_dropout}')
+        cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, dropout=float(args.traj_dropout)))
     cache_dir = args.cache_dir or 'auto'
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 fills the cache first
