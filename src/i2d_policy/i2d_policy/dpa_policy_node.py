@@ -111,8 +111,9 @@ class DPAPlannerConfig:
     """'auto' (cuda if available, else cpu), 'cpu', 'cuda', 'cuda:N'."""
     eta: float = 0.0
     """DDIM eta: 0 = deterministic DDIM (evaluation); > 0 stochastic (exploration, 1 = fine-tuning)."""
-    fast_path: str = 'traced'
-    """One of :data:`FAST_PATHS`."""
+    fast_path: str = 'unrolled'
+    """One of :data:`FAST_PATHS`. 'unrolled' is the fastest plan (one graph for the K steps) and
+    costs a few seconds of tracing at start (K = 50: ~2 s); 'traced' starts faster."""
     threads: int = 1
     """torch intra-op threads of the sampler (0 = leave torch's default). The U-Net's batch-1
     steps are per-op overhead bound: a second thread does not make them faster."""
