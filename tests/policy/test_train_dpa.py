@@ -12,7 +12,7 @@ import torch
 from i2d_policy.dpa import DiffusionPolicyActor
 from i2d_policy.ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update
 from i2d_policy.train_dpa import (CKPT_NAME, CSV_NAME, PNG_NAME, TIMING_FIELDS, TrainConfig, evaluate, main,
-                                  parameter_digest, resolve_config)
+                                  parameter_digest, resolve_config, train)
 
 from .conftest import tiny_dpa_config
 
@@ -74,6 +74,22 @@ def test_resume_continues_exactly(tmp_path):
     assert digest(split) == digest(straight)
     payload = torch.load(split / CKPT_NAME, weights_only=True)
     assert payload['extra']['iteration'] == 4
+
+
+def test_a_stop_request_ends_after_the_iteration_with_a_checkpoint_and_resume_is_exact(tmp_path):
+    class Requested:  # what GracefulStop looks like once Ctrl-C / SIGTERM arrived
+        requested = True
+
+    straight, stopped = tmp_path / 'straight', tmp_path / 'stopped'
+    main(tiny_args(straight, '--run.iterations', 3, '--run.checkpoint_every', 0))
+    cfg, _ = resolve_config(tiny_args(stopped, '--run.iterations', 3, '--run.checkpoint_every', 0,
+                                      '--run.eval_episodes', 2))
+    summary = train(cfg, Requested())
+    assert summary['stopped_at'] == 1
+    assert 'before_return_mean' in summary['eval'] and 'after_return_mean' not in summary['eval']
+    assert torch.load(stopped / CKPT_NAME, weights_only=True)['extra']['iteration'] == 1
+    main(['--run.out_dir', str(stopped), '--run.resume', 'auto'])
+    assert rows(stopped) == rows(straight) and digest(stopped) == digest(straight)
 
 
 def test_resume_refuses_a_corrupt_or_foreign_checkpoint(tmp_path, capsys):

@@ -131,3 +131,30 @@ def test_traj_dropout_is_set_and_saved(bags, tmp_path):
     assert model.config.trajectory.dropout == 0.2 and model.traj_embed.dropout == 0.2
     with pytest.raises(SystemExit, match='traj-dropout'):
         T.main(common(bags, tmp_path / 'bad', 1) + ['--traj-dropout', '1.5'])
+
+
+def test_sigterm_stops_with_a_checkpoint_and_resume_continues(bags, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / 'sig'
+    cmd = [sys.executable, '-m', 'i2d_world_model.train_world_model', *common(bags, out, 100000),
+           '--eval-every', '100000', '--ckpt-every', '100000', '--threads', '1']
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS='1'))
+    lines, deadline = [], time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if line.startswith('train_world_model: step 2 '):
+            break
+    proc.send_signal(signal.SIGTERM)
+    rest, _ = proc.communicate(timeout=120)
+    text = ''.join(lines) + rest
+    assert proc.returncode == 0, text
+    assert 'stopped on SIGTERM' in text
+    step = torch.load(out / 'train_state.pt', weights_only=True)['step']
+    assert step >= 2  # the step it was in, not the last periodic checkpoint (none was due)
+    assert DiffDreamer.load(out / 'model.pt').checkpoint_extra['step'] == step
+    assert T.main(common(bags, out, step + 1) + ['--eval-every', '100000', '--resume']) == 0
+    assert torch.load(out / 'train_state.pt', weights_only=True)['step'] == step + 1

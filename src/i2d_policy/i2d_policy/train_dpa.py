@@ -750,8 +750,12 @@ def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tens
 
 
 # ----------------------------------------------------------------------------- training
-def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Run (or resume) a training run; returns a summary (rank 0's view)."""
+def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
+    """Run (or resume) a training run; returns a summary (rank 0's view).
+
+    ``stop_request``: an object whose ``requested`` turns true to stop (``GracefulStop``): the run
+    ends after the current iteration with a checkpoint (continue with ``run.resume``), without the
+    after-training evaluation."""
     cfg.check()
     run = cfg.run
     torch.set_num_threads(max(1, run.threads))
@@ -849,6 +853,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                      'world_size': ddp.world_size}
             actor.save(out_dir / CKPT_NAME, extra=extra)
 
+    stopped_at = None
     for iteration in range(start + 1, run.iterations + 1):
         # ---- 1. rollout in the policy environment
         t0 = time.perf_counter()
@@ -906,13 +911,23 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             f'kl {row["approx_kl"]:.4f} clip {row["clipfrac"]:.2f} ev {row["explained_variance"]:5.2f} | '
             f'{row["env_steps_per_s"]:5.1f} env-steps/s {row["denoise_transitions_per_s"]:6.0f} denoise/s | '
             f'{t_iter:5.1f} s/it (roll {t_rollout:.1f} upd {t_update:.1f}) | ETA {_fmt_time(eta_s)}')
-        if (run.checkpoint_every > 0 and iteration % run.checkpoint_every == 0) or iteration == run.iterations:
+        stop_now = torch.tensor([float(stop_request is not None and stop_request.requested)],
+                                dtype=torch.float64, device=device)
+        stop_now = bool(ddp.all_reduce_sum(stop_now).item() > 0)  # every rank stops at the same iteration
+        if ((run.checkpoint_every > 0 and iteration % run.checkpoint_every == 0) or iteration == run.iterations
+                or stop_now):
             save_checkpoint(iteration)
+        if stop_now:
+            stopped_at = iteration
+            log(f'stopped on request after iteration {iteration}: checkpoint written; continue with '
+                f'--run.out_dir {out_dir} --run.resume auto')
+            break
 
     # ---- after training: evaluation, rank consistency
     summary: dict[str, Any] = {'iterations': run.iterations, 'env_steps': env_steps,
-                               'wall_time_s': time.perf_counter() - t_start, 'pretrain': pretrain_logs}
-    if run.eval_episodes > 0 and ddp.main:
+                               'wall_time_s': time.perf_counter() - t_start, 'pretrain': pretrain_logs,
+                               'stopped_at': stopped_at}
+    if run.eval_episodes > 0 and ddp.main and stopped_at is None:
         after = summarize(evaluate(actor, cfg.env, run.eval_episodes, run.eval_seed, run.eval_envs))
         eval_ref.update({f'after_{k}': v for k, v in after.items()})
         log(f'[eval] after training: return {after["return_mean"]:.1f} RC {after["route_completion"]:.1f}% '
@@ -940,8 +955,11 @@ def main(argv: list[str] | None = None) -> None:
     if print_only:
         print(json.dumps(cfg.to_dict(), indent=2))
         return
+    from i2d_common.graceful_stop import GracefulStop
+
     try:
-        train(cfg)
+        with GracefulStop() as stop_request:  # Ctrl-C / SIGTERM: stop after this iteration, with a checkpoint
+            train(cfg, stop_request)
         if dist.is_initialized():
             # every rank reaches teardown together: a rank that destroyed its gloo group while the
             # other was still finishing aborted once ("terminate called without an active exception")

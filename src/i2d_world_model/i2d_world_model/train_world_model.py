@@ -330,7 +330,16 @@ def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int)
 
 
 def main(argv=None) -> int:
+    """Train; Ctrl-C or SIGTERM stops at the end of the current step with a checkpoint (resume with
+    --resume); a second signal stops at once."""
+    from i2d_common.graceful_stop import GracefulStop
+
     args = parse_args(argv)
+    with GracefulStop() as stop_request:
+        return _train(args, stop_request)
+
+
+def _train(args: Args, stop_request) -> int:
     world = int(os.environ.get('WORLD_SIZE', '1'))
     rank = int(os.environ.get('RANK', '0'))
     local_rank = int(os.environ.get('LOCAL_RANK', '0'))
@@ -480,7 +489,8 @@ def main(argv=None) -> int:
             window_clips += batch['frames'].shape[0] * world
             window_data += data_s
             elapsed = time.monotonic() - t_start
-            done = step >= args.steps or (args.max_minutes > 0 and elapsed >= args.max_minutes * 60)
+            done = (step >= args.steps or (args.max_minutes > 0 and elapsed >= args.max_minutes * 60)
+                    or stop_request.requested)
             if world > 1:  # every rank stops together (the wall-clock test may differ by rank)
                 flag = torch.tensor([float(done)], device=device)
                 dist.all_reduce(flag, op=dist.ReduceOp.MAX)
@@ -522,6 +532,8 @@ def main(argv=None) -> int:
         else:
             epoch, epoch_pos = epoch + 1, 0
             sampler.set_epoch(epoch)
+    if stop_request.requested:
+        say(f'stopped on {stop_request.name} at step {step}; continue with --resume')
     say(f'done at step {step} ({(time.monotonic() - t_start) / 60:.1f} min); checkpoint {model_path}')
     digest = parameter_digest(model)
     digests = [None] * world
