@@ -81,7 +81,27 @@ def test_encoder_threads_apply_to_the_encoder_only_and_plan_the_same(tiny_checkp
     if two.encoder_threads > 1:
         assert seen[:4] == [2, 1, 2, 1]  # push, then state: each switched there and back
     with pytest.raises(PlannerSetupError, match='encoder_threads'):
-        DPAPlannerConfig(encoder_threads=-1)
+        DPAPlannerConfig(encoder_threads=-2)
+
+
+def test_auto_encoder_threads_choose_at_start_and_fall_back_when_slow(tiny_checkpoint):
+    actor = DiffusionPolicyActor.from_checkpoint(tiny_checkpoint).eval()
+    logs = []
+    auto = DPAPlanner(DPAPlannerConfig(fast_path='traced', threads=1, encoder_threads=-1, warmup=1),
+                      actor=actor, log=logs.append)
+    assert auto.encoder_threads in (1, 2)
+    if (os.cpu_count() or 1) >= 2:
+        assert auto.encoder_choice.startswith(f'encoder threads: {auto.encoder_threads}')
+        assert 'encoder threads' in auto.describe()
+    # the guard: pretend two threads were chosen at 1 ms, then a pass takes 10 ms
+    auto.encoder_threads, auto._encoder_reference_ms = 2, 1.0
+    auto._guard_encoder(2.5)
+    assert auto.encoder_threads == 2 and not logs
+    auto._guard_encoder(10.0)
+    assert auto.encoder_threads == 1 and auto._encoder_reference_ms is None
+    assert logs and 'busy' in logs[-1]
+    auto._guard_encoder(100.0)  # for good: no second message
+    assert len(logs) == 1
 
 
 def test_random_init_and_denoising_step_override():

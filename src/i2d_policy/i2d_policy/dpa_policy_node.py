@@ -117,11 +117,15 @@ class DPAPlannerConfig:
     threads: int = 1
     """torch intra-op threads of the sampler (0 = leave torch's default). The U-Net's batch-1
     steps are per-op overhead bound: a second thread does not make them faster."""
-    encoder_threads: int = 2
+    encoder_threads: int = -1
     """torch intra-op threads while the state encoder runs (the backbone's convolutions and the
-    transformer's 50 MB of matrix products, which two threads run 1.3x / 2x faster here;
-    docs/benchmarks/dpa_latency.md), at most the machine's cores; 0 = the same as ``threads``.
-    In lockstep the rest of the graph waits for the plan, so the cores are free then."""
+    transformer's 50 MB of matrix products, which two threads run 1.3x / 2x faster on an idle
+    2-core machine; docs/benchmarks/dpa_latency.md). -1 = auto: at start two threads (at most the
+    cores) are timed against ``threads`` on the warm-up frame and kept if 10 % faster; if a later
+    encoder pass takes 3x its start-up time (other jobs took the cores: OpenMP threads then wait
+    for each other, up to 1 s per pass measured), the planner falls back to ``threads`` for good.
+    0 = the same as ``threads``; N > 0 = N, fixed.
+    The encoder's output was bitwise the same with one and two threads here (20 frames, paper size)."""
     warmup: int = 2
     """Dummy plans run at start, so the first real plan does not pay the graphs' first runs."""
     random_init_seed: int = 0
@@ -140,8 +144,10 @@ class DPAPlannerConfig:
             problems.append(f'image_size must be (height, width) >= 0, got {self.image_size}')
         if not (np.isfinite(self.eta) and 0.0 <= self.eta <= 1.0):
             problems.append(f'eta must be in [0, 1], got {self.eta}')
-        if self.threads < 0 or self.encoder_threads < 0 or self.warmup < 0:
-            problems.append('threads, encoder_threads and warmup must be >= 0')
+        if self.threads < 0 or self.warmup < 0:
+            problems.append('threads and warmup must be >= 0')
+        if self.encoder_threads < -1:
+            problems.append(f'encoder_threads must be >= -1 (-1 = auto), got {self.encoder_threads}')
         if problems:
             raise PlannerSetupError('; '.join(problems))
 
@@ -357,6 +363,10 @@ class DPAPlanner:
         self.threads = torch.get_num_threads()
         self.encoder_threads = (min(cfg.encoder_threads, os.cpu_count() or 1) if cfg.encoder_threads > 0
                                 else self.threads)
+        self._encoder_reference_ms: float | None = None
+        """Auto encoder threads: the start-up time (ms) of one multi-threaded push + state."""
+        self.encoder_choice = ''
+        """Auto encoder threads: what was measured at start and chosen (for the start-up log)."""
         self.device = resolve_device(cfg.device) if actor is None else actor.device
         if actor is None:
             actor, self.source = build_actor(cfg, self.device)
@@ -385,6 +395,8 @@ class DPAPlanner:
         for i in range(cfg.warmup):
             h, w = self.image_size
             self.plan(np.zeros((h, w, 3), np.uint8), seed=i)
+        if cfg.encoder_threads == -1:
+            self._choose_encoder_threads()
         self.reset()
 
     # -------------------------------------------------------------- set-up
@@ -411,6 +423,42 @@ class DPAPlanner:
             films = self.actor.unet.film(s.timesteps, cond.repeat(k, 1)).view(k, 1, -1)
             return torch.jit.freeze(torch.jit.trace(loop, (x, films, noise), check_trace=False))
 
+    def _encoder_pass_ms(self, n: int, passes: int = 5) -> float:
+        """Median ms of push + state with ``n`` encoder threads (after one untimed pass)."""
+        self.encoder_threads = n
+        frame = np.zeros(self.image_size + (3,), np.uint8)
+        times = []
+        for i in range(passes + 1):
+            t0 = time.perf_counter()
+            self.push(frame)
+            self.state()
+            if i:
+                times.append((time.perf_counter() - t0) * 1e3)
+        self.context.reset()
+        return float(np.median(times))
+
+    def _choose_encoder_threads(self) -> None:
+        """encoder_threads = -1: keep min(2, cores) threads if they are 10 % faster than ``threads``."""
+        multi = min(2, os.cpu_count() or 1)
+        if self.device.type != 'cpu' or multi <= self.threads:
+            self.encoder_threads = self.threads
+            return
+        single_ms, multi_ms = self._encoder_pass_ms(self.threads), self._encoder_pass_ms(multi)
+        if multi_ms < 0.9 * single_ms:
+            self.encoder_threads, self._encoder_reference_ms = multi, multi_ms
+        else:
+            self.encoder_threads = self.threads
+        self.encoder_choice = (f'encoder threads: {self.encoder_threads} (start-up push + state {single_ms:.1f} ms '
+                               f'with {self.threads}, {multi_ms:.1f} ms with {multi})')
+
+    def _guard_encoder(self, pass_ms: float) -> None:
+        """Auto encoder threads: fall back to ``threads`` once a pass takes 3x its start-up time."""
+        ref = self._encoder_reference_ms
+        if ref is not None and self.encoder_threads != self.threads and pass_ms > 3.0 * ref:
+            self._log(f'state encoder took {pass_ms:.0f} ms with {self.encoder_threads} threads (start-up: '
+                      f'{ref:.1f} ms): the cores are busy, using {self.threads} from now on')
+            self.encoder_threads, self._encoder_reference_ms = self.threads, None
+
     # -------------------------------------------------------------- properties
     @property
     def image_size(self) -> tuple[int, int]:
@@ -428,7 +476,8 @@ class DPAPlanner:
     def describe(self) -> str:
         h, w = self.image_size
         return (f'{self.source}; K={self.n_steps}, P={self.context_length}, {w}x{h}, eta {self.eta:g}, '
-                f'{self.fast_path}, {self.device}, {self.threads} thread(s), encoder {self.encoder_threads}')
+                f'{self.fast_path}, {self.device}, {self.threads} thread(s), '
+                + (self.encoder_choice or f'encoder threads: {self.encoder_threads}'))
 
     # -------------------------------------------------------------- planning
     def reset(self) -> None:
@@ -450,6 +499,7 @@ class DPAPlanner:
             s = self.context.state()
             self._sync()
         self.timings['state'] = (time.perf_counter() - t0) * 1e3
+        self._guard_encoder(self.timings['state'] + self.timings.get('push', 0.0))
         return s
 
     def sample(self, state: torch.Tensor, seed: int) -> np.ndarray:
@@ -558,7 +608,8 @@ PARAMS = (
     ParamSpec('fast_path', f'inference path, one of {FAST_PATHS} (docs/benchmarks/dpa_latency.md)', read_only=True),
     ParamSpec('threads', "torch intra-op threads of the sampler; 0 = torch's default", (0, 64), True),
     ParamSpec('encoder_threads', 'torch intra-op threads of the state encoder (at most the cores); '
-              "0 = as 'threads'", (0, 64), True),
+              "-1 = auto (2 if faster at start, back to 'threads' when the cores get busy), 0 = as 'threads'",
+              (-1, 64), True),
 )
 
 DEFAULTS: dict[str, Any] = {
