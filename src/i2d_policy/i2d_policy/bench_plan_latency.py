@@ -78,6 +78,11 @@ class CompiledEpsNet:
         return self.forward_with_film(x, self.film(t, cond))
 
 
+def _enc_label(n: int) -> str:
+    """encoder_threads in a variant / node-namespace name: 'auto' for -1 (a ROS name has no '-')."""
+    return 'auto' if n < 0 else str(n)
+
+
 # ------------------------------------------------------------------------------ in-core
 class Variant:
     """One way of planning; ``run(msg, seed)`` returns per-stage milliseconds."""
@@ -129,7 +134,7 @@ def in_core(args, log: Callable[[str], None]) -> tuple[list[Variant], dict[str, 
     variants = []
     for name in args.paths:
         for enc in args.encoder_threads:
-            label = name if len(args.encoder_threads) == 1 else f'{name}_enc{enc}'
+            label = name if len(args.encoder_threads) == 1 else f'{name}_enc{_enc_label(enc)}'
             if name == 'naive':
                 if enc == args.encoder_threads[0]:  # predict_action: one thread count throughout
                     variants.append(Variant('naive', naive_actor=actor, threads=args.threads))
@@ -215,7 +220,7 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     for path, enc in [(p, e) for p in args.ros_paths for e in args.encoder_threads]:
-        name = path if len(args.encoder_threads) == 1 else f'{path}_enc{enc}'
+        name = path if len(args.encoder_threads) == 1 else f'{path}_enc{_enc_label(enc)}'
         cmd = [sys.executable, '-m', 'i2d_policy.dpa_policy_node', '--ros-args', '-r', f'__ns:=/{name}',
                '-p', f'fast_path:={path}', '-p', f'threads:={args.threads}', '-p', f'encoder_threads:={enc}',
                '-p', f'denoising_steps:={args.steps}', '-p', 'device:=cpu']
@@ -318,8 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--steps', type=int, default=50, help='K, denoising steps')
     ap.add_argument('--threads', type=int, default=1, help='torch intra-op threads (the sampler)')
     ap.add_argument('--encoder-threads', type=int, nargs='+', default=[DPAPlannerConfig.encoder_threads],
-                    help='torch threads of the state encoder (DPAPlannerConfig.encoder_threads); several '
-                         'values: each variant and node once per value, named <path>_enc<n>')
+                    help='torch threads of the state encoder (DPAPlannerConfig.encoder_threads, -1 = auto); '
+                         'several values: each variant and node once per value, named <path>_enc<n|auto>')
     ap.add_argument('--checkpoint', default='', help='a DPA checkpoint (default: random-init paper-size actor)')
     ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled'],
                     choices=('naive', 'compiled') + FAST_PATHS, help='in-core variants')
