@@ -14,10 +14,10 @@ def test_report_has_every_variant_and_node(tmp_path, capsys):
     ckpt = DiffusionPolicyActor(tiny_dpa_config(n_steps=5)).save(tmp_path / 'tiny.pt')
     out = tmp_path / 'report.md'
     assert B.main(['--checkpoint', str(ckpt), '--plans', '3', '--paths', 'eager', 'traced',
-                   '--encoder-threads', '1', '2', '--ros', '--ros-paths', 'traced', '--ros-warmup', '1',
+                   '--encoder-threads', '1', '2', '--ros', '--ros-paths', 'traced', '--ros-warmup', '1', '--ros-gap', '0.01',
                    '--log-dir', str(tmp_path / 'logs'), '--out', str(out)]) == 0
     text = out.read_text()
     for name in ('eager_enc1', 'eager_enc2', 'traced_enc1', 'traced_enc2'):
         assert f'| `{name}` |' in text, name
     assert 'Through ROS' in text and '| `traced_enc1` | **' in text and '| `traced_enc2` | **' in text
-    assert '1/2 in the state encoder' in text
+    assert '1/2 in the state encoder' in text and '0.01 s between requests' in text

@@ -282,6 +282,10 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
                     ex.spin_once(timeout_sec=0.01)
                 if i >= args.ros_warmup:
                     times[name].append((received[name][stamp_ns] - t0) * 1e3)
+                if args.ros_gap > 0:  # the node idles between plans, as between policy steps in a drive
+                    gap_end = time.monotonic() + args.ros_gap
+                    while time.monotonic() < gap_end:
+                        ex.spin_once(timeout_sec=max(0.0, gap_end - time.monotonic()))
         info['load_after'] = loadavg()
     finally:
         ex.shutdown()
@@ -336,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--ros', action='store_true', help='also measure through ROS (node processes)')
     ap.add_argument('--ros-paths', nargs='+', default=['eager', 'traced'], choices=FAST_PATHS,
                     help='fast_path of each node process')
+    ap.add_argument('--ros-gap', type=float, default=0.0,
+                    help='seconds between a plan received and the next request (0 = back to back)')
     ap.add_argument('--ros-warmup', type=int, default=5, help='untimed requests per node first')
     ap.add_argument('--start-timeout', type=float, default=120.0, help='s to wait for the node processes')
     ap.add_argument('--log-dir', default='/tmp/bench_plan_latency', help='node process logs')
@@ -368,7 +374,8 @@ def main(argv: list[str] | None = None) -> int:
         ref_name = next(iter(times))
         ref_p50 = percentiles(times[ref_name])[0]
         ros_lines = [f'Through ROS: Image + StepStatus published -> Path received, {args.plans} requests per '
-                     f'node process (after {args.ros_warmup} untimed), alternating; '
+                     f'node process (after {args.ros_warmup} untimed), alternating, {args.ros_gap:g} s between '
+                     f'requests; '
                      f'load before {rinfo["load_before"]}, after {rinfo["load_after"]}.', '',
                      f'| node fast_path | p50 | p99 | mean | vs {ref_name} (p50) |', '|---|---|---|---|---|']
         for name, t in times.items():
