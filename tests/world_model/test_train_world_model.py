@@ -158,3 +158,10 @@ def test_sigterm_stops_with_a_checkpoint_and_resume_continues(bags, tmp_path):
     assert DiffDreamer.load(out / 'model.pt').checkpoint_extra['step'] == step
     assert T.main(common(bags, out, step + 1) + ['--eval-every', '100000', '--resume']) == 0
     assert torch.load(out / 'train_state.pt', weights_only=True)['step'] == step + 1
+
+
+def test_context_dropout_is_diffdreamer_only(bags, tmp_path):
+    with pytest.raises(SystemExit, match='diffdreamer only'):
+        T.main(common(bags, tmp_path / 'ar', 1) + ['--model', 'autoregressive', '--context-dropout', '0.5'])
+    with pytest.raises(SystemExit, match='context-dropout'):
+        T.main(common(bags, tmp_path / 'bad', 1) + ['--context-dropout', '1.0'])

@@ -117,3 +117,30 @@ def test_a_few_optimisation_steps_reduce_the_loss(tiny_cfg, batch_factory):
         opt.step()
     after = evaluate()
     assert after < 0.8 * before, (before, after)
+
+
+def test_context_dropout_shows_a_still_past_in_training_only(tiny_cfg, batch_factory):
+    cfg = dataclasses.replace(tiny_cfg, loss=dataclasses.replace(tiny_cfg.loss, context_dropout=0.999))
+    model = DiffDreamer(cfg)
+    seen = []
+    real = model.denoiser.forward
+    model.denoiser.forward = lambda x, *a, **k: (seen.append(x.detach().clone()), real(x, *a, **k))[1]
+    batch = batch_factory(cfg)
+    n = cfg.context_frames
+    current = frames_to_float(batch['frames'][:, n - 1:n])
+    torch.manual_seed(0)
+    model.train()
+    model.loss(batch)
+    assert torch.equal(seen[-1][:, :n], current.expand(-1, n, -1, -1, -1))  # every past frame = the current
+    model.eval()
+    model.loss(batch)
+    assert torch.equal(seen[-1][:, :n], frames_to_float(batch['frames'][:, :n]))  # eval: the real past
+
+
+def test_stored_config_without_a_later_field_loads_with_its_default():
+    d = C.default().to_dict()
+    del d['loss']['context_dropout']  # a checkpoint written before the field existed
+    assert C.WorldModelConfig.from_dict(d).loss.context_dropout == 0.0
+    d['loss']['nonsense'] = 1
+    with pytest.raises(C.ConfigError, match='nonsense'):
+        C.WorldModelConfig.from_dict(d)

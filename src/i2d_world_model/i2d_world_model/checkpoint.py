@@ -33,7 +33,7 @@ FORMAT_VERSION = 1
 RUNTIME_KEYS = frozenset({
     'edm.P_mean', 'edm.P_std', 'edm.sigma_min', 'edm.sigma_max', 'edm.rho', 'edm.n_sampling_steps',
     'edm.sampler', 'edm.guidance_scale', 'loss.lambda_dynamics', 'loss.lambda_structure',
-    'loss.lambda_reward', 'trajectory.dropout', 'unet.dropout',
+    'loss.lambda_reward', 'loss.context_dropout', 'trajectory.dropout', 'unet.dropout',
 })
 """Config fields that do not affect the weights' meaning; they may differ between checkpoint and model."""
 

@@ -2,7 +2,8 @@
 
 Every dataclass validates itself on construction and converts to and from a plain dict (the form a
 checkpoint stores): `to_dict()` gives only ints, floats, strings, bools and lists;
-`from_dict()` rejects unknown and missing keys with a message that names them.
+`from_dict()` rejects unknown and missing keys with a message that names them, except the keys a
+class lists in `ADDED_LATER` (fields added after checkpoints were written: absent = the default).
 
 Three presets:
 - `tiny()`: 16x16 frames, about 43 k parameters, for the unit tests (seconds).
@@ -42,6 +43,9 @@ class _DictMixin:
             out[f.name] = v
         return out
 
+    ADDED_LATER: tuple[str, ...] = ()
+    """Fields that an older stored dict may lack; they take their defaults."""
+
     @classmethod
     def from_dict(cls, d: dict[str, Any]):
         if not isinstance(d, dict):
@@ -49,7 +53,8 @@ class _DictMixin:
         hints = typing.get_type_hints(cls)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
-        missing = sorted(names - set(d))
+        missing = sorted(names - set(d) - set(cls.ADDED_LATER))
+        names &= set(d)
         if unknown or missing:
             raise ConfigError(f'{cls.__name__}: unknown keys {unknown}, missing keys {missing}')
         kwargs = {}
@@ -182,16 +187,23 @@ class RewardHeadConfig(_DictMixin):
 class LossConfig(_DictMixin):
     """Weights of L = L_diffusion + l1 * L_dynamics + l2 * L_structure + l3 * L_r."""
 
+    ADDED_LATER = ('context_dropout',)
+
     lambda_dynamics: float = 1.0
     """l1. L_dynamics is the Delta-weighted extra term, so l1 = 1 reproduces Vista's a = 1 + Delta_n^2 loss."""
     lambda_structure: float = 0.1
     """l2. Weight of the high-pass structure preservation term (Vista: 0.1)."""
     lambda_reward: float = 1.0
     """l3. Weight of the reward regression term 1/2 (r_hat - r)^2."""
+    context_dropout: float = 0.0
+    """Training only: probability that a clip's past context frames are all replaced by its current
+    frame in the model's input, so that the ongoing motion cannot be read off the past and has to
+    come from the trajectory (the targets are unchanged)."""
 
     def __post_init__(self) -> None:
         _check(min(self.lambda_dynamics, self.lambda_structure, self.lambda_reward) >= 0,
                'loss weights must be >= 0')
+        _check(0.0 <= self.context_dropout < 1.0, 'loss.context_dropout must lie in [0, 1)')
 
 
 @dataclass(frozen=True)

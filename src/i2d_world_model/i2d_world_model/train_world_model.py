@@ -110,6 +110,9 @@ class Args:
     traj_dropout: float = -1.0
     """Probability of training a clip without its trajectory (what classifier-free guidance,
     edm.guidance_scale > 1, needs); < 0 = the preset's trajectory.dropout."""
+    context_dropout: float = -1.0
+    """Probability of training a clip with a still past (its context frames all replaced by the
+    current one, loss.context_dropout); < 0 = the preset's."""
     init_from: str = ''
     """Fresh runs: start from the weights of this model.pt (same --model and --preset; e.g. to
     fine-tune on new data), with a new optimizer at step 0 ('' = a random init; --resume wins)."""
@@ -368,6 +371,12 @@ def _train(args: Args, stop_request) -> int:
         if not args.traj_dropout < 1:
             raise SystemExit(f'train_world_model: --traj-dropout must be in [0, 1), got {args.traj_dropout}')
         cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, dropout=float(args.traj_dropout)))
+    if args.context_dropout >= 0:
+        if not args.context_dropout < 1:
+            raise SystemExit(f'train_world_model: --context-dropout must be in [0, 1), got {args.context_dropout}')
+        if args.context_dropout > 0 and args.model != 'diffdreamer':
+            raise SystemExit('train_world_model: --context-dropout is implemented for --model diffdreamer only')
+        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, context_dropout=float(args.context_dropout)))
     cache_dir = args.cache_dir or 'auto'
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 fills the cache first

@@ -193,7 +193,11 @@ class DiffDreamer(WorldModelBase):
         x = frames_to_float(frames)  # (B, F, 3, h, w)
         sigma = sample_training_sigma(b, cfg.edm, device=x.device)  # (B,)
         noisy_future = x[:, n_ctx:] + sigma.view(-1, 1, 1, 1, 1) * torch.randn_like(x[:, n_ctx:])
-        x_noisy = torch.cat([x[:, :n_ctx], noisy_future], dim=1)
+        context = x[:, :n_ctx]
+        if self.training and cfg.loss.context_dropout > 0:  # a still past: the motion must come from traj
+            still = torch.rand(b, device=x.device) < cfg.loss.context_dropout
+            context = torch.where(still.view(-1, 1, 1, 1, 1), x[:, n_ctx - 1:n_ctx].expand_as(context), context)
+        x_noisy = torch.cat([context, noisy_future], dim=1)
         sig = torch.cat([sigma.new_zeros(b, n_ctx), sigma[:, None].expand(b, cfg.horizon)], dim=1)  # (B, F)
         denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(traj))
         r_pred = r_true = None
