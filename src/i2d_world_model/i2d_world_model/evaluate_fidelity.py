@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 import os
 import sys
@@ -317,7 +318,6 @@ def main(argv=None) -> int:
     if args.checkpoint:
         dd = DiffDreamer.load(args.checkpoint).eval()
         if args.guidance is not None:
-            import dataclasses
             dd.config = dataclasses.replace(dd.config, edm=dataclasses.replace(dd.config.edm,
                                                                               guidance_scale=float(args.guidance)))
         models.append(('diffdreamer', dd))

@@ -332,6 +332,15 @@ def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int)
     return {k: v / max(n, 1) for k, v in sums.items()}
 
 
+def _override(cfg, flag: str, section: str, **values):
+    """cfg with ``section``'s fields set to ``values`` (floats), validated by the config itself."""
+    try:
+        part = dataclasses.replace(getattr(cfg, section), **{k: float(v) for k, v in values.items()})
+        return dataclasses.replace(cfg, **{section: part})
+    except C.ConfigError as exc:
+        raise SystemExit(f'train_world_model: {flag}: {exc}') from exc
+
+
 def main(argv=None) -> int:
     """Train; Ctrl-C or SIGTERM stops at the end of the current step with a checkpoint (resume with
     --resume); a second signal stops at once."""
@@ -368,15 +377,11 @@ def _train(args: Args, stop_request) -> int:
 
     cfg = getattr(C, args.preset)()
     if args.traj_dropout >= 0:
-        if not args.traj_dropout < 1:
-            raise SystemExit(f'train_world_model: --traj-dropout must be in [0, 1), got {args.traj_dropout}')
-        cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, dropout=float(args.traj_dropout)))
+        cfg = _override(cfg, '--traj-dropout', 'trajectory', dropout=args.traj_dropout)
     if args.context_dropout >= 0:
-        if not args.context_dropout < 1:
-            raise SystemExit(f'train_world_model: --context-dropout must be in [0, 1), got {args.context_dropout}')
         if args.context_dropout > 0 and args.model != 'diffdreamer':
             raise SystemExit('train_world_model: --context-dropout is implemented for --model diffdreamer only')
-        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, context_dropout=float(args.context_dropout)))
+        cfg = _override(cfg, '--context-dropout', 'loss', context_dropout=args.context_dropout)
     cache_dir = args.cache_dir or 'auto'
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 fills the cache first
