@@ -91,6 +91,49 @@ def test_clips_align_frames_plans_rewards_by_stamp(recorded, tmp_path):
     assert len(ds) == sum(n - P - H for n in per_ep.values())
 
 
+def read_odom(bag: Path) -> dict[int, tuple[float, float, float]]:
+    """Independent read of the bag's odom: stamp -> (x, y, yaw)."""
+    from rosbags.highlevel import AnyReader
+
+    out = {}
+    with AnyReader([bag]) as reader:
+        for conn, _t, raw in reader.messages(connections=[c for c in reader.connections if c.topic == '/odom']):
+            m = reader.deserialize(raw, conn.msgtype)
+            q = m.pose.pose.orientation
+            out[m.header.stamp.sec * 10**9 + m.header.stamp.nanosec] = (
+                m.pose.pose.position.x, m.pose.pose.position.y, 2 * np.arctan2(q.z, q.w))
+    return out
+
+
+def test_driven_trajectory_is_the_recorded_path_in_the_current_base_link(recorded, tmp_path):
+    from i2d_world_model.evaluate_fidelity import psnr
+    from i2d_world_model.plan_warp import PlanWarp
+
+    ds = D.BagClipDataset(recorded.parent, past_frames=P, horizon=H, cache_dir=tmp_path / 'cache', trajectory='driven')
+    plan_ds = D.BagClipDataset(recorded.parent, past_frames=P, horizon=H, cache_dir=tmp_path / 'cache')
+    assert len(ds) == len(plan_ds) > 0  # every step of the bag has its odom
+    odom = read_odom(recorded)
+    warp = PlanWarp(C.PlanWarpConfig(), *ds.clip(0)['frames'].shape[1:3])
+    gain = []
+    for i in range(0, len(ds), 7):
+        c = ds.clip(i)
+        x0, y0, yaw0 = odom[int(c['stamps'][P])]
+        for k in range(H):
+            x, y, _ = odom[int(c['stamps'][P + 1 + k])]
+            # the waypoint is the later position seen from the pose at t (x forward, y left)
+            fwd = np.cos(yaw0) * (x - x0) + np.sin(yaw0) * (y - y0)
+            left = -np.sin(yaw0) * (x - x0) + np.cos(yaw0) * (y - y0)
+            np.testing.assert_allclose(c['trajectory'][k], [fwd, left], atol=1e-4)
+        np.testing.assert_array_equal(c['plan'], plan_ds.clip(i)['trajectory'])
+        assert 0.5 < c['trajectory'][0, 0] < 2.0  # about a metre per policy step
+        # the warp along the driven path predicts the next recorded frame better than the frame itself
+        cur = torch.from_numpy(c['frames'][P]).permute(2, 0, 1)[None].float() / 127.5 - 1
+        pred = warp.predict(cur, torch.from_numpy(c['trajectory'])[None])[0, 0]
+        pred = ((pred + 1) * 127.5).round().byte().permute(1, 2, 0).numpy()
+        gain.append(psnr(pred, c['frames'][P + 1]) - psnr(c['frames'][P], c['frames'][P + 1]))
+    assert np.mean(gain) > 0, gain
+
+
 def test_item_matches_world_model_batch(recorded, tmp_path):
     from i2d_world_model.world_model import DiffDreamer
 
@@ -102,6 +145,8 @@ def test_item_matches_world_model_batch(recorded, tmp_path):
     assert batch['trajectory'].shape == (2, cfg.horizon, 2) and batch['rewards'].shape == (2, cfg.horizon)
     loss, logs = DiffDreamer(cfg).loss(batch)
     assert torch.isfinite(loss) and 'reward' in logs
+    with pytest.raises(ValueError, match='trajectory must be one of'):
+        D.BagClipDataset(recorded.parent, trajectory='odom')
 
 
 def test_corrupt_and_truncated_bags_are_skipped_with_a_warning(recorded, tmp_path, caplog):

@@ -78,8 +78,8 @@ def test_command_end_to_end(tmp_path, capsys):
     text = capsys.readouterr().out
     assert 'diffdreamer' in text and 'autoregressive' in text
     rows = list(csv.DictReader(open(out / 'fidelity.csv')))
-    assert len(rows) == 3 * cfg.horizon
-    assert {r['model'] for r in rows} == {'diffdreamer', 'autoregressive', 'copy_last'}
+    assert len(rows) == 4 * cfg.horizon
+    assert {r['model'] for r in rows} == {'diffdreamer', 'autoregressive', 'copy_last', 'plan_warp'}
     assert all(math.isfinite(float(r['psnr_db'])) and -1 <= float(r['ssim']) <= 1 for r in rows)
     # copy_last by hand: the last context frame against every future frame
     n_ctx = cfg.context_frames
@@ -88,9 +88,38 @@ def test_command_end_to_end(tmp_path, capsys):
         got = next(float(r['psnr_db']) for r in rows if r['model'] == 'copy_last' and int(r['step']) == k)
         assert got == pytest.approx(want, abs=1e-3)
     ctl = list(csv.DictReader(open(out / 'controllability.csv')))
-    assert len(ctl) == 3 * cfg.horizon
+    assert len(ctl) == 4 * cfg.horizon
     assert (out / 'fidelity.png').stat().st_size > 0
     assert (out / 'case_0.png').exists() and (out / 'case_1.png').exists() and not (out / 'case_2.png').exists()
     import cv2
     pic = cv2.imread(str(out / 'case_0.png'))
     assert pic is not None and pic.shape[0] > 5 * cfg.image_height
+
+
+def test_plan_warp_reference_on_rendered_drives():
+    """Clips rendered by the bridge's camera along a lane change: the plan-warp reference beats
+    copy_last at every step (measured: by 12 dB at k = 1, 2.7 dB at k = 9) and moves the scene the right way for left and right plans."""
+    from i2d_sim_bridge.camera import CameraConfig, CameraRenderer, PinholeCamera
+    from i2d_sim_bridge.road import RoadGeometry
+    from i2d_sim_bridge.scenarios import Appearance, Segment
+    from i2d_world_model.evaluate_fidelity import evaluate_copy_last, evaluate_plan_warp
+    from i2d_world_model.plan_warp import poses_from_waypoints
+    import torch
+
+    cfg = C.default()
+    render = CameraRenderer(PinholeCamera(CameraConfig()), Appearance(),
+                            RoadGeometry((Segment(300.0),), lanes=3, lane_width=4.0)).render
+    clips, trajs = [], []
+    for sign in (1.0, -1.0):
+        k = np.arange(1, cfg.horizon + 1, dtype=np.float32)
+        traj = np.stack([k, sign * 0.3 * np.minimum(k, 6)], axis=1).astype(np.float32)  # drift sideways, then straight
+        poses = poses_from_waypoints(torch.from_numpy(traj)[None])[0].numpy()
+        x0, y0 = 30.0, 4.0
+        past = [render(x0 - (cfg.past_frames - j), y0, 0.0) for j in range(cfg.context_frames)]
+        future = [render(x0 + x, y0 + y, yaw) for x, y, yaw in poses]
+        clips.append(np.stack(past + future))
+        trajs.append(traj)
+    data = {'frames': np.stack(clips), 'trajectory': np.stack(trajs), 'rewards': np.zeros((2, cfg.horizon), np.float32)}
+    warp, copy = evaluate_plan_warp(data, cfg), evaluate_copy_last(data, cfg.context_frames)
+    assert np.all(warp['psnr'].mean(0) > copy['psnr'].mean(0) + 2.0), (warp['psnr'].mean(0), copy['psnr'].mean(0))
+    assert np.all(warp["shift"] > 0), warp["shift"]

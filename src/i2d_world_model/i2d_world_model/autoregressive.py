@@ -12,6 +12,8 @@ reward head are used. Measured at the default preset (2 CPU threads): 1.67 M par
 - Waypoint of a step: the step's own (Delta X, Delta Y) = tau_{j+1} - tau_j, i.e. the next
   waypoint expressed relative to the frame being extended (translation only, the convention of
   the trajectory's cumulative Delta Y).
+- With `config.plan_warp`, the one future frame also gets the current frame of its window warped by
+  that step's motion (plan_warp.relative_poses of the trajectory's poses: translation and turn).
 - Training: for each clip, one step j in [0, H) is drawn uniformly; frames j .. j+P+1 of the clip
   are the context and the target. With one future frame L_dynamics is 0 (losses.py). The reward
   head is trained exactly as DiffDreamer's, on all H recorded windows.
@@ -26,6 +28,7 @@ import torch
 from .config import WorldModelConfig
 from .edm import Denoiser, sample, sample_training_sigma
 from .losses import world_model_loss
+from .plan_warp import relative_poses
 from .reward_head import StateEncoder, actions_from_trajectory
 from .video_unet import VideoUNet
 from .world_model import WorldModelBase, eval_mode, frames_to_float, frames_to_uint8, make_generator
@@ -39,7 +42,8 @@ class AutoregressiveWorldModel(WorldModelBase):
     def __init__(self, config: WorldModelConfig | None = None, state_encoder: StateEncoder | None = None):
         super().__init__(config, state_encoder)
         cfg = self.config
-        net = VideoUNet(cfg.unet, n_frames=cfg.context_frames + 1, horizon=1, traj_dim=cfg.trajectory.embed_dim)
+        net = VideoUNet(cfg.unet, n_frames=cfg.context_frames + 1, horizon=1, traj_dim=cfg.trajectory.embed_dim,
+                        guide_channels=self.guide_channels)
         self.denoiser = Denoiser(net, cfg.edm)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -58,7 +62,12 @@ class AutoregressiveWorldModel(WorldModelBase):
         noisy = x[:, n_ctx:] + sigma.view(-1, 1, 1, 1, 1) * torch.randn_like(x[:, n_ctx:])
         x_noisy = torch.cat([x[:, :n_ctx], noisy], dim=1)
         sig = torch.cat([sigma.new_zeros(b, n_ctx), sigma[:, None]], dim=1)  # (B, P+2)
-        denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(step))
+        keep = self.traj_embed.sample_keep(b, x.device)
+        guide = None
+        if self.warp is not None:
+            motion = relative_poses(self.poses(traj))[torch.arange(b, device=frames.device), j][:, None]  # (B, 1, 3)
+            guide = self.guide_from_poses(x[:, n_ctx - 1], motion, keep)
+        denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(step, keep=keep), guide)
         r_pred = r_true = None
         if batch.get('rewards') is not None:
             r_true = self._rewards(batch['rewards'], b)
@@ -75,12 +84,19 @@ class AutoregressiveWorldModel(WorldModelBase):
         ctx = self._frames(context, cfg.context_frames, 'context')
         traj = self._trajectory(trajectory, ctx.shape[0])
         steps = actions_from_trajectory(traj)  # (B, H, 2)
+        motion = relative_poses(self.poses(traj)) if self.warp is not None else None  # (B, H, 3)
         gen = make_generator(seed, self.device)
         clip = ctx
         with eval_mode(self):
             for i in range(cfg.horizon):
                 window = frames_to_float(clip[:, -cfg.context_frames:])
-                fn = self.denoise_fn(window[:, -1], self.traj_embed(steps[:, i:i + 1]))
+                guide = null_guide = None
+                if motion is not None:
+                    guide = self.guide_from_poses(window[:, -1], motion[:, i:i + 1])
+                    null_guide = self.guide_from_poses(window[:, -1], motion[:, i:i + 1], torch.zeros_like(
+                        traj[:, 0, 0], dtype=torch.bool))
+                fn = self.denoise_fn(window[:, -1], self.traj_embed(steps[:, i:i + 1]), guide=guide,
+                                     null_guide=null_guide)
                 new = sample(fn, window, 1, cfg.edm, gen, n_steps, sampler)[:, -1:]
                 clip = torch.cat([clip, frames_to_uint8(new)], dim=1)
             rewards = self.reward_head(clip, traj).float()

@@ -11,7 +11,9 @@ Payload (a plain dict, nothing but tensors and Python primitives):
 
 Compatibility: a checkpoint loads into a model when every config field that shapes or interprets
 the weights is equal; the fields in RUNTIME_KEYS (sampler settings, training-only settings) may
-differ, and the model keeps its own.
+differ, and the model keeps its own. `load_state(..., add_guide=True)` also loads a model trained
+without the plan-warp guide into one with it (fine-tuning): the stem's new input channels start at
+zero, so the widened model first computes exactly what the stored one did.
 """
 
 from __future__ import annotations
@@ -120,12 +122,31 @@ def check_encoder(path, payload: dict[str, Any], has_external: bool) -> None:
                               'load it without a state_encoder')
 
 
-def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: WorldModelConfig) -> None:
-    """Load the payload's weights into `model` after checking that the configs are compatible."""
-    diffs = config_differences(payload['config'].to_dict(), model_config.to_dict())
+GUIDE_KEYS = ('plan_warp', 'warp.')
+"""Config fields of the plan-warp guide (plan_warp.py), which add_guide loading may add."""
+STEM_WEIGHT = 'denoiser.net.stem.weight'
+
+
+def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: WorldModelConfig,
+               add_guide: bool = False) -> None:
+    """Load the payload's weights into `model` after checking that the configs are compatible.
+
+    add_guide: the checkpoint may lack the plan-warp guide that `model_config` has; its stem is
+    zero-padded on the new input channels (they follow the old ones, video_unet.VideoUNet)."""
+    stored = payload['config']
+    state = payload['state_dict']
+    widen = add_guide and model_config.plan_warp and not stored.plan_warp
+    ignore = RUNTIME_KEYS | {k for k in _flatten(model_config.to_dict()) if k.startswith(GUIDE_KEYS)} if widen \
+        else RUNTIME_KEYS
+    diffs = config_differences(stored.to_dict(), model_config.to_dict(), ignore=ignore)
     if diffs:
         raise CheckpointError(f'{path} is incompatible with this model (checkpoint vs model): ' + '; '.join(diffs))
+    if widen and STEM_WEIGHT in state:
+        old, new = state[STEM_WEIGHT], model.state_dict()[STEM_WEIGHT]
+        if old.shape[1] < new.shape[1] and old.shape[0] == new.shape[0] and old.shape[2:] == new.shape[2:]:
+            pad = old.new_zeros(old.shape[0], new.shape[1] - old.shape[1], *old.shape[2:])
+            state = {**state, STEM_WEIGHT: torch.cat([old, pad], dim=1)}
     try:
-        model.load_state_dict(payload['state_dict'], strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f'{path}: weights do not fit the model: {e}') from e

@@ -207,8 +207,38 @@ class LossConfig(_DictMixin):
 
 
 @dataclass(frozen=True)
+class PlanWarpConfig(_DictMixin):
+    """The plan-warp guide (plan_warp.py): the recording camera's mount and optics (the defaults of
+    i2d_sim_bridge.camera.CameraConfig; fx follows from fov_deg and the model's frame width) and the
+    ego's heading response to its path."""
+
+    fov_deg: float = 90.0
+    """Horizontal field of view [deg]."""
+    mount_x: float = 1.0
+    """Camera position in base_link [m]: ahead of the vehicle centre..."""
+    mount_y: float = 0.0
+    """...to the left..."""
+    mount_z: float = 1.5
+    """...and above the ground."""
+    pitch_deg: float = 6.0
+    """Downward pitch [deg]."""
+    heading_lag_m: float = 2.5
+    """Distance [m] over which the heading closes 1 - 1/e of its gap to the path's direction: the
+    kinematic bicycle of highway-env turns at v sin(beta) / (L / 2), L = 5 m, so L / 2; 0 = the
+    heading is the direction of the path segment."""
+
+    def __post_init__(self) -> None:
+        _check(0.0 < self.fov_deg < 180.0, 'warp.fov_deg must lie in (0, 180)')
+        _check(self.mount_z > 0.0, 'warp.mount_z must be > 0 (the camera above the ground)')
+        _check(-89.0 < self.pitch_deg < 89.0, 'warp.pitch_deg must lie in (-89, 89)')
+        _check(self.heading_lag_m >= 0.0, 'warp.heading_lag_m must be >= 0')
+
+
+@dataclass(frozen=True)
 class WorldModelConfig(_DictMixin):
     """The whole world model: frame geometry, clip layout and the component configs."""
+
+    ADDED_LATER = ('plan_warp', 'warp')
 
     image_height: int = 64
     """Height of the camera frames (rgb8) in pixels."""
@@ -230,6 +260,11 @@ class WorldModelConfig(_DictMixin):
     """Reward head."""
     loss: LossConfig = field(default_factory=LossConfig)
     """Loss weights."""
+    plan_warp: bool = False
+    """Also give every future frame the current frame warped to the trajectory's camera pose there,
+    plus its validity mask, as input channels (plan_warp.py; DiffDreamer only)."""
+    warp: PlanWarpConfig = field(default_factory=PlanWarpConfig)
+    """Camera geometry and heading model of the plan warp (used when plan_warp is on)."""
 
     def __post_init__(self) -> None:
         _check(self.past_frames >= 0, 'past_frames must be >= 0')

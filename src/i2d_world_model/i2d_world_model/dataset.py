@@ -12,13 +12,19 @@ Alignment (NOTES.md section 5, at the policy-step spacing):
   up to and including the next plan_due tick: StepStatus.reward is the reward of the transition that
   led to its tick, so the ticks s+1 .. s+T (T = ticks_per_policy_step) hold the rewards earned while
   the action of tick s was driven. A policy step cut short by the episode's end sums the ticks it has.
-- A clip at policy step t holds the frames of steps t-P .. t+H, the plan of step t (the world model's
-  `trajectory`) and the rewards of steps t .. t+H-1 (reward k led to future frame k). Every one of
-  those steps lies in one episode (same `StepStatus.episode`, steps increasing from the episode's
-  step 0) and has its frame; step t has its plan and its reward window is complete.
+- Its pose is the `odom` message with the tick's stamp (map -> base_link: x, y, yaw).
+- A clip at policy step t holds the frames of steps t-P .. t+H, its trajectory and the rewards of
+  steps t .. t+H-1 (reward k led to future frame k). The trajectory (`trajectory=`) is either
+  'plan': the plan of step t, what the policy asked for, or
+  'driven': the poses of steps t+1 .. t+H in step t's base_link as (H, 2) waypoints, where the ego
+  actually went while the frames were recorded (it replans every step and the follower lags, so
+  beyond a step or two the plan of step t is not what the future frames show). Every one of those
+  steps lies in one episode (same `StepStatus.episode`, steps increasing from the episode's step
+  0) and has its frame; step t has its plan (and steps t .. t+H their poses, for 'driven') and
+  its reward window is complete.
 
 Loading: each bag is decoded once into `<cache_dir>/<bag name>-<key>.npz` (plan_due frames uint8 at
-the recorded size, plans, rewards, episode ids, ticks, stamps); the key hashes the bag's file sizes
+the recorded size, plans, poses, rewards, episode ids, ticks, stamps); the key hashes the bag's file sizes
 and mtimes, so a re-recorded bag is decoded again and an unchanged one never. A bag that cannot be
 read (corrupt, truncated, no metadata) is reported with `logging.warning` naming it and skipped;
 the other bags are used.
@@ -37,15 +43,19 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from i2d_common.geometry import quaternion_to_yaw
+
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 IMAGE_TOPIC = 'camera/image_raw'
 STATUS_TOPIC = 'sim/status'
 PLAN_TOPIC = 'plan'
+ODOM_TOPIC = 'odom'
+TRAJECTORY_SOURCES = ('plan', 'driven')
 
-__all__ = ['BagClipDataset', 'BagSteps', 'bag_cache_key', 'decode_bag', 'find_bags', 'load_bag_steps',
-           'resize_frames']
+__all__ = ['BagClipDataset', 'BagSteps', 'bag_cache_key', 'decode_bag', 'driven_waypoints', 'find_bags',
+           'load_bag_steps', 'resize_frames']
 
 
 @dataclass
@@ -62,6 +72,10 @@ class BagSteps:
     """(N, H, 2) float32 plan waypoints (x, y) in base_link (zeros where `has_plan` is False)."""
     has_plan: np.ndarray
     """(N,) bool: a plan with the tick's stamp was recorded."""
+    poses: np.ndarray
+    """(N, 3) float64 ego pose (x, y, yaw) in the odom message's frame (zeros where `has_pose` is False)."""
+    has_pose: np.ndarray
+    """(N,) bool: an odom message with the tick's stamp was recorded (bags without `odom`: all False)."""
     rewards: np.ndarray
     """(N,) float32 reward of the policy step: sum of StepStatus.reward over ticks (s, next plan_due]."""
     reward_complete: np.ndarray
@@ -120,10 +134,12 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
     statuses: list[tuple[int, int, int, bool, float]] = []  # (stamp, episode, tick, plan_due, reward)
     images: dict[int, np.ndarray] = {}
     plans: dict[int, np.ndarray] = {}
+    poses: dict[int, tuple[float, float, float]] = {}
+    wanted = (IMAGE_TOPIC, STATUS_TOPIC, PLAN_TOPIC, ODOM_TOPIC)
     with AnyReader([bag]) as reader:  # message definitions come from the bag
-        conns = [c for c in reader.connections if c.topic.lstrip('/') in (IMAGE_TOPIC, STATUS_TOPIC, PLAN_TOPIC)]
+        conns = [c for c in reader.connections if c.topic.lstrip('/') in wanted]
         topics = {c.topic.lstrip('/') for c in conns}
-        missing = {IMAGE_TOPIC, STATUS_TOPIC, PLAN_TOPIC} - topics
+        missing = {IMAGE_TOPIC, STATUS_TOPIC, PLAN_TOPIC} - topics  # odom is optional
         if missing:
             raise ValueError(f'topics missing: {sorted(missing)}')
         for conn, _t, raw in reader.messages(connections=conns):
@@ -134,6 +150,9 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
                 statuses.append((stamp, int(msg.episode), int(msg.step), bool(msg.plan_due), float(msg.reward)))
             elif topic == IMAGE_TOPIC:
                 images[stamp] = _image_array(msg)
+            elif topic == ODOM_TOPIC:
+                p = msg.pose.pose
+                poses[stamp] = (float(p.position.x), float(p.position.y), quaternion_to_yaw(p.orientation))
             else:
                 plans[stamp] = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses],
                                         dtype=np.float32)
@@ -159,6 +178,7 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
         name=bag.name,
         frames=np.zeros((n, *frame_shape), np.uint8), has_frame=np.zeros(n, bool),
         plans=np.zeros((n, horizon, 2), np.float32), has_plan=np.zeros(n, bool),
+        poses=np.zeros((n, 3), np.float64), has_pose=np.zeros(n, bool),
         rewards=np.array([r[3] for r in rows], np.float32), reward_complete=np.array([r[4] for r in rows], bool),
         episode=np.array([r[1] for r in rows], np.int64), tick=np.array([r[2] for r in rows], np.int64),
         stamp=np.array([r[0] for r in rows], np.int64))
@@ -169,10 +189,14 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
         plan = plans.get(stamp)
         if plan is not None and len(plan) == horizon:
             out.plans[k], out.has_plan[k] = plan, True
+        pose = poses.get(stamp)
+        if pose is not None:
+            out.poses[k], out.has_pose[k] = pose, True
     return out
 
 
-_FIELDS = ('frames', 'has_frame', 'plans', 'has_plan', 'rewards', 'reward_complete', 'episode', 'tick', 'stamp')
+_FIELDS = ('frames', 'has_frame', 'plans', 'has_plan', 'poses', 'has_pose', 'rewards', 'reward_complete',
+           'episode', 'tick', 'stamp')
 
 
 def load_bag_steps(bag: str | os.PathLike, cache_dir: str | os.PathLike | None) -> tuple[BagSteps, bool]:
@@ -226,12 +250,17 @@ class BagClipDataset(Dataset):
         cache_dir: where the per-bag .npz caches live (default `<folder>/.wm_cache`); None = no cache.
         stride: policy steps between the starts of consecutive clips.
         episodes: keep only clips whose (bag name, episode) is in this set (held-out splits).
+        trajectory: 'plan' (the plan of step t) or 'driven' (the ego's recorded path over the
+            horizon; needs `odom` in the bags, clips without every pose are skipped).
     """
 
     def __init__(self, bags: str | os.PathLike | Sequence[str | os.PathLike], past_frames: int = 5,
                  horizon: int = 9, size: tuple[int, int] | None = None,
                  cache_dir: str | os.PathLike | None = 'auto', stride: int = 1,
-                 episodes: set[tuple[str, int]] | None = None):
+                 episodes: set[tuple[str, int]] | None = None, trajectory: str = 'plan'):
+        if trajectory not in TRAJECTORY_SOURCES:
+            raise ValueError(f'trajectory must be one of {TRAJECTORY_SOURCES}, got {trajectory!r}')
+        self.trajectory_source = trajectory
         if isinstance(bags, (str, os.PathLike)):
             root = Path(bags)
             bag_list = find_bags(root)
@@ -261,7 +290,7 @@ class BagClipDataset(Dataset):
             self.steps.append(steps)
         self.index: list[tuple[int, int]] = []  # (bag, policy step t)
         for b, s in enumerate(self.steps):
-            for t in valid_clip_starts(s, past_frames, horizon)[::stride]:
+            for t in valid_clip_starts(s, past_frames, horizon, need_poses=trajectory == 'driven')[::stride]:
                 if episodes is None or (s.name, int(s.episode[t])) in episodes:
                     self.index.append((b, int(t)))
 
@@ -273,14 +302,17 @@ class BagClipDataset(Dataset):
         return len(self.index)
 
     def clip(self, i: int) -> dict[str, np.ndarray]:
-        """Numpy clip i with its provenance: frames (F, h, w, 3), trajectory, rewards, stamps, episode."""
+        """Numpy clip i with its provenance: frames (F, h, w, 3), trajectory (of the dataset's source),
+        plan, driven (None without poses), rewards, stamps, episode, bag."""
         b, t = self.index[i]
         s = self.steps[b]
         P, H = self.past_frames, self.horizon
         sl = slice(t - P, t + H + 1)
-        return {'frames': resize_frames(s.frames[sl], self.size), 'trajectory': s.plans[t],
-                'rewards': s.rewards[t:t + H], 'stamps': s.stamp[sl], 'episode': int(s.episode[t]),
-                'bag': s.name}
+        driven = driven_waypoints(s.poses[t:t + H + 1]) if s.has_pose[t:t + H + 1].all() else None
+        traj = driven if self.trajectory_source == 'driven' else s.plans[t]
+        return {'frames': resize_frames(s.frames[sl], self.size), 'trajectory': traj, 'plan': s.plans[t],
+                'driven': driven, 'rewards': s.rewards[t:t + H], 'stamps': s.stamp[sl],
+                'episode': int(s.episode[t]), 'bag': s.name}
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         c = self.clip(i)
@@ -289,8 +321,17 @@ class BagClipDataset(Dataset):
                 'rewards': torch.from_numpy(c['rewards'].copy())}
 
 
-def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int) -> np.ndarray:
-    """Policy steps t whose clip t-P .. t+H lies in one episode with every frame, plan_t and rewards."""
+def driven_waypoints(poses: np.ndarray) -> np.ndarray:
+    """(H + 1, 3) poses (x, y, yaw) of steps t .. t+H -> (H, 2) float32 positions of t+1 .. t+H in t's base_link."""
+    x0, y0, yaw0 = poses[0]
+    d = poses[1:, :2] - (x0, y0)
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1).astype(np.float32)
+
+
+def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int, need_poses: bool = False) -> np.ndarray:
+    """Policy steps t whose clip t-P .. t+H lies in one episode with every frame, plan_t and rewards
+    (and, with need_poses, the poses of t .. t+H)."""
     P, H = past_frames, horizon
     n = len(s)
     starts = []
@@ -300,6 +341,8 @@ def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int) -> np.ndarray
         if not (np.all(ep == ep[0]) and np.all(np.diff(ticks) > 0)):
             continue  # crosses an episode boundary (or a reset inside one episode id)
         if not (s.has_frame[sl].all() and s.has_plan[t] and s.reward_complete[t:t + H].all()):
+            continue
+        if need_poses and not s.has_pose[t:t + H + 1].all():
             continue
         starts.append(t)
     return np.array(starts, dtype=np.int64)

@@ -60,8 +60,9 @@ def sample_training_sigma(batch: int, cfg: EDMConfig, device=None, generator: to
 class Denoiser(nn.Module):
     """D(x; sigma): the EDM-preconditioned wrapper of a video U-Net.
 
-    forward(x_noisy (B, F, C, h, w), sigma (B, F), current (B, C, h, w), traj_emb (B, H, D))
-    -> denoised clip (B, F, C, h, w). Frames with sigma == 0 are the context.
+    forward(x_noisy (B, F, C, h, w), sigma (B, F), current (B, C, h, w), traj_emb (B, H, D)[, guide])
+    -> denoised clip (B, F, C, h, w). Frames with sigma == 0 are the context; `guide` goes to the
+    network unscaled (video_unet.VideoUNet).
     """
 
     def __init__(self, net: nn.Module, cfg: EDMConfig):
@@ -70,10 +71,13 @@ class Denoiser(nn.Module):
         self.sigma_data = cfg.sigma_data
 
     def forward(self, x_noisy: torch.Tensor, sigma: torch.Tensor, current: torch.Tensor,
-                traj_emb: torch.Tensor) -> torch.Tensor:
+                traj_emb: torch.Tensor, guide: torch.Tensor | None = None) -> torch.Tensor:
         c_skip, c_out, c_in, c_noise = preconditioning(sigma, self.sigma_data)
         bc = (..., None, None, None)
-        out = self.net(c_in[bc] * x_noisy, c_noise, sigma == 0, current, traj_emb)
+        if guide is None:
+            out = self.net(c_in[bc] * x_noisy, c_noise, sigma == 0, current, traj_emb)
+        else:
+            out = self.net(c_in[bc] * x_noisy, c_noise, sigma == 0, current, traj_emb, guide)
         return c_skip[bc] * x_noisy + c_out[bc] * out
 
 

@@ -5,8 +5,10 @@
     python -m i2d_world_model.evaluate_fidelity --checkpoint WM.pt --baseline AR.pt --clips clips.npz --out OUT
 
 Data: `--bags` (a folder of rosbags, read with `dataset.BagClipDataset` at the model's P, H and
-frame size) or `--clips` (an .npz with frames (N, P+1+H, h, w, 3) uint8, trajectory (N, H, 2),
-rewards (N, H)). Either model is optional (at least one).
+frame size; `--trajectory driven`, the default, conditions each clip on the path the ego actually
+drove over the horizon, what its recorded future frames show; `plan` on the plan of its step t) or
+`--clips` (an .npz with frames (N, P+1+H, h, w, 3) uint8, trajectory (N, H, 2), rewards (N, H)).
+Either model is optional (at least one).
 
 Per model and horizon step k = 1..H (imagined from the recorded context with the recorded
 trajectory, seeded):
@@ -15,20 +17,27 @@ trajectory, seeded):
   written here, no scikit-image), against the recorded future frame;
 - reward-prediction error |r_hat_k - r_k| (mean) against the recorded rewards;
 - the same PSNR / SSIM for `copy_last`, the last context frame repeated: the no-model reference a
-  world model has to beat.
+  world model has to beat, and for `plan_warp`, the current frame warped to the trajectory's camera
+  poses (plan_warp.PlanWarp, the current frame where the warp has no source): geometry, no learning.
 Controllability: the same context imagined with a constant-left and a constant-right trajectory
-(every step the extreme Delta Y bin, +0.45 m / -0.45 m) must give futures whose image content
-moves the right way: driving left moves the scene RIGHT in the image. `horizontal_shift` finds the
-horizontal displacement (pixels) of the lower image half (road, lane markings) of the left future
-relative to the right future by normalised cross-correlation over integer shifts; positive = the
-left future's content lies to the right = correct. Reported per step: mean shift and the
-fraction of clips with the correct sign (and with the wrong one; shift 0 counts as neither).
+(every step one Delta Y bin off straight, +-1/11 m per metre: a 5.2 degree path, 0.8 m sideways
+over the horizon) must give futures whose image content moves the right way: driving left moves
+the scene RIGHT in the image. `horizontal_shift` finds the horizontal displacement (pixels) of the
+left future relative to the right one by normalised cross-correlation over integer shifts up to
+half the width, on the band of rows just below the horizon (`probe_rows`: far road and its
+markings, where the heading dominates the shift); positive = the left future's content lies to
+the right = correct. Reported per step: mean shift and the fraction of clips with the correct
+sign (and with the wrong one; shift 0 counts as neither). Why this probe: with the extreme bin
+(+-0.45 m per metre) and the lower image half, which an earlier version used, left and right
+futures drift apart by more than the search range and the periodic lane markings alias, so even
+the exact geometric warp scored 42-62 % correct from k = 4 on; with this one it scores 100 % at
+every step (data/heldout_explore, 24 clips).
 No feature-space distance is computed (FID/FVD need hub weights; NOTES.md section 6).
 
 Outputs in --out: `fidelity.csv` (model, step, psnr_db, ssim, reward_abs_err, n_clips), `fidelity.png`,
 `controllability.csv` (model, step, mean_shift_px, frac_correct, frac_wrong, n_clips),
 `case_<i>.png` (rows: context | ground truth; DiffDreamer and baseline with the recorded
-trajectory; DiffDreamer left and right), and the table on stdout.
+trajectory; DiffDreamer left and right; the plan warp), and the table on stdout.
 """
 from __future__ import annotations
 
@@ -44,7 +53,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-LEFT_DY = 5.0 / 11.0   # centre of the leftmost Delta Y bin of the paper's 11 bins over (-0.5, 0.5) m
+PROBE_DY = 1.0 / 11.0   # centre of the Delta Y bin next to straight of the paper's 11 bins over (-0.5, 0.5) m
 """Delta Y per step of the controllability trajectories (metres, + = left)."""
 
 
@@ -94,19 +103,32 @@ def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 255.0, win_size: int 
     return float(m.mean())
 
 
-def _lower_gray(img: np.ndarray) -> np.ndarray:
+def _gray_rows(img: np.ndarray, rows: slice | None) -> np.ndarray:
     g = np.asarray(img, np.float64)
     if g.ndim == 3:
         g = g.mean(axis=2)
-    return g[g.shape[0] // 2:]
+    return g[g.shape[0] // 2:] if rows is None else g[rows]
 
 
-def horizontal_shift(a: np.ndarray, b: np.ndarray, max_shift: int | None = None) -> int:
-    """Integer s maximising the normalised cross-correlation of a[:, x] with b[:, x - s] on the lower
-    image halves (grey): s > 0 means a's content lies s pixels to the RIGHT of b's.
+def probe_rows(cfg) -> slice:
+    """The controllability band: the rows from just below the horizon down a sixth of the image
+    (the horizon from the model's camera geometry, config.PlanWarpConfig)."""
+    from i2d_sim_bridge.camera import CameraConfig, PinholeCamera
+
+    h = cfg.image_height
+    cam = PinholeCamera(CameraConfig(width=cfg.image_width, height=h, fov_deg=cfg.warp.fov_deg,
+                                     pitch_deg=cfg.warp.pitch_deg))
+    top = min(max(0, int(math.ceil(cam.horizon_row))), h - 1)
+    return slice(top, min(h, top + max(2, h // 6)))
+
+
+def horizontal_shift(a: np.ndarray, b: np.ndarray, max_shift: int | None = None, rows: slice | None = None) -> int:
+    """Integer s maximising the normalised cross-correlation of a[:, x] with b[:, x - s] on the given
+    rows (default: the lower image halves; grey): s > 0 means a's content lies s pixels to the RIGHT
+    of b's. max_shift: default a quarter of the width.
 
     Ties (e.g. flat images) resolve to the smallest |s|, so featureless images give 0."""
-    ga, gb = _lower_gray(a), _lower_gray(b)
+    ga, gb = _gray_rows(a, rows), _gray_rows(b, rows)
     w = ga.shape[1]
     m = max(1, w // 4) if max_shift is None else int(max_shift)
     best, best_s = -np.inf, 0
@@ -123,7 +145,14 @@ def horizontal_shift(a: np.ndarray, b: np.ndarray, max_shift: int | None = None)
     return best_s
 
 
-def side_trajectories(horizon: int, dy: float = LEFT_DY, dx: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def probe_shifts(left: np.ndarray, right: np.ndarray, cfg) -> np.ndarray:
+    """(N, H) horizontal_shift of each left-trajectory future against the right one (probe band, up to w/2)."""
+    rows, m = probe_rows(cfg), cfg.image_width // 2
+    return np.array([[horizontal_shift(left[i, k], right[i, k], m, rows) for k in range(left.shape[1])]
+                     for i in range(len(left))])
+
+
+def side_trajectories(horizon: int, dy: float = PROBE_DY, dx: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """(left, right): (H, 2) waypoints with a constant Delta Y of +dy / -dy per step."""
     k = np.arange(1, horizon + 1, dtype=np.float32)
     left = np.stack([k * dx, k * dy], axis=1).astype(np.float32)
@@ -134,7 +163,7 @@ def side_trajectories(horizon: int, dy: float = LEFT_DY, dx: float = 1.0) -> tup
 
 # ===================================================================================== data
 def load_clips(cfg, bags: str | None = None, clips: str | None = None, max_clips: int = 32,
-               stride: int = 1) -> dict[str, np.ndarray]:
+               stride: int = 1, trajectory: str = 'driven') -> dict[str, np.ndarray]:
     """frames (N, P+1+H, h, w, 3) uint8, trajectory (N, H, 2) float32, rewards (N, H) float32."""
     if clips:
         with np.load(clips) as z:
@@ -143,7 +172,7 @@ def load_clips(cfg, bags: str | None = None, clips: str | None = None, max_clips
     elif bags:
         from .dataset import BagClipDataset
         ds = BagClipDataset(bags, past_frames=cfg.past_frames, horizon=cfg.horizon,
-                            size=(cfg.image_height, cfg.image_width), stride=stride)
+                            size=(cfg.image_height, cfg.image_width), stride=stride, trajectory=trajectory)
         if len(ds) == 0:
             raise SystemExit(f'no clips in {bags} (skipped bags: {ds.skipped})')
         idx = np.linspace(0, len(ds) - 1, min(max_clips, len(ds))).round().astype(int)
@@ -186,7 +215,7 @@ def evaluate_model(model, data: dict[str, np.ndarray], seed: int = 0, batch: int
     left, right = side_trajectories(hz)
     fl, _ = _imagine(model, ctx, np.repeat(left[None], n, 0), seed, batch)
     fr, _ = _imagine(model, ctx, np.repeat(right[None], n, 0), seed, batch)
-    shifts = np.array([[horizontal_shift(fl[i, k], fr[i, k]) for k in range(hz)] for i in range(n)])
+    shifts = probe_shifts(fl, fr, cfg)
     return {'psnr': psnrs, 'ssim': ssims, 'reward_err': rerr, 'shift': shifts,
             'frames': frames, 'left': fl, 'right': fr}
 
@@ -201,6 +230,31 @@ def evaluate_copy_last(data: dict[str, np.ndarray], n_ctx: int) -> dict:
     psnrs = np.array([[psnr(ctx_last[i], future[i, k]) for k in range(hz)] for i in range(n)])
     ssims = np.array([[ssim(ctx_last[i], future[i, k]) for k in range(hz)] for i in range(n)])
     return {'psnr': psnrs, 'ssim': ssims, 'reward_err': np.full((n, hz), np.nan), 'shift': np.zeros((n, hz))}
+
+
+def evaluate_plan_warp(data: dict[str, np.ndarray], cfg) -> dict:
+    """The geometric reference: future frame k = the current frame warped to the trajectory's pose k
+    (plan_warp.PlanWarp with cfg.warp; the current frame where the warp has no source). No reward."""
+    from .plan_warp import PlanWarp
+
+    n_ctx = cfg.context_frames
+    warp = PlanWarp(cfg.warp, cfg.image_height, cfg.image_width)
+
+    def predict(traj: np.ndarray) -> np.ndarray:
+        cur = torch.from_numpy(np.ascontiguousarray(data['frames'][:, n_ctx - 1].transpose(0, 3, 1, 2)))
+        x = warp.predict(cur.float() / 127.5 - 1.0, torch.from_numpy(np.ascontiguousarray(traj, np.float32)))
+        return ((x.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2).numpy()
+
+    future = data['frames'][:, n_ctx:]
+    n, hz = future.shape[:2]
+    frames = predict(data['trajectory'])
+    left, right = side_trajectories(hz)
+    fl, fr = predict(np.repeat(left[None], n, 0)), predict(np.repeat(right[None], n, 0))
+    return {'psnr': np.array([[psnr(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)]),
+            'ssim': np.array([[ssim(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)]),
+            'reward_err': np.full((n, hz), np.nan),
+            'shift': probe_shifts(fl, fr, cfg),
+            'frames': frames}
 
 
 def plot_fidelity(fid: list[dict], ctl: list[dict], path: Path) -> None:
@@ -308,6 +362,10 @@ def main(argv=None) -> int:
                          "default: the checkpoint's; > 1 needs a model trained with trajectory dropout, 2x cost)")
     ap.add_argument('--no-copy-last', action='store_true',
                     help="leave out the 'copy_last' reference (the last context frame as every future frame)")
+    ap.add_argument('--no-plan-warp', action='store_true',
+                    help="leave out the 'plan_warp' reference (the current frame warped to the trajectory's poses)")
+    ap.add_argument('--trajectory', choices=('driven', 'plan'), default='driven',
+                    help="--bags: condition each clip on the path driven over its horizon (from odom) or the plan of its step t")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -331,7 +389,7 @@ def main(argv=None) -> int:
         if (mc.context_frames, mc.horizon, mc.frame_shape) != (cfg.context_frames, cfg.horizon, cfg.frame_shape):
             ap.error(f'{name} has P+1/H/frame shape {mc.context_frames}/{mc.horizon}/{mc.frame_shape}, '
                      f'the first model {cfg.context_frames}/{cfg.horizon}/{cfg.frame_shape}')
-    data = load_clips(cfg, args.bags, args.clips, args.max_clips, args.stride)
+    data = load_clips(cfg, args.bags, args.clips, args.max_clips, args.stride, args.trajectory)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results, fid, ctl = {}, [], []
@@ -342,6 +400,12 @@ def main(argv=None) -> int:
         ctl += b
     if not args.no_copy_last:
         a, b = summary_rows('copy_last', evaluate_copy_last(data, cfg.context_frames))
+        fid += a
+        ctl += b
+    warp_res = None
+    if not args.no_plan_warp:
+        warp_res = evaluate_plan_warp(data, cfg)
+        a, b = summary_rows('plan_warp', warp_res)
         fid += a
         ctl += b
     _write_csv(out / 'fidelity.csv', fid)
@@ -355,6 +419,8 @@ def main(argv=None) -> int:
         rows = [(f'{n} (recorded)', r['frames'][i]) for n, r in results.items()]
         first = next(iter(results))
         rows += [(f'{first} left', results[first]['left'][i]), (f'{first} right', results[first]['right'][i])]
+        if warp_res is not None:
+            rows.append(('plan_warp (recorded)', warp_res['frames'][i]))
         save_png(out / f'case_{i}.png', case_picture(data['frames'][i, :n_ctx], data['frames'][i, n_ctx:], rows))
     print(f'{len(data["frames"])} held-out clips, P+1 = {n_ctx}, H = {cfg.horizon}, '
           f'{cfg.image_width}x{cfg.image_height}; shift = left future vs right future (+ = correct)')

@@ -52,14 +52,23 @@ class TrajectoryEmbedding(nn.Module):
         self.register_buffer('coord_scale', torch.tensor(cfg.coord_scale, dtype=torch.float32),
                              persistent=False)
 
-    def forward(self, trajectory: torch.Tensor) -> torch.Tensor:
+    def forward(self, trajectory: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+        """keep: (B,) bool, which samples keep their trajectory (None: drawn by `sample_keep`)."""
         if trajectory.shape[-1] != 2:
             raise ValueError(f'trajectory must end in 2 coordinates (x, y), got shape {tuple(trajectory.shape)}')
         emb = fourier_embed(trajectory * self.coord_scale.to(trajectory.dtype), self.n_frequencies)  # (B, H, D)
-        if self.training and self.dropout > 0:
-            keep = torch.rand(emb.shape[0], device=emb.device) >= self.dropout  # (B,)
+        if keep is None:
+            keep = self.sample_keep(emb.shape[0], emb.device)
+        if keep is not None:
             emb = emb * keep.to(emb.dtype).view(-1, *([1] * (emb.dim() - 1)))
         return emb
+
+    def sample_keep(self, batch: int, device=None) -> torch.Tensor | None:
+        """(B,) bool mask of the samples that keep their trajectory in training; None when nothing is
+        dropped (eval mode or dropout 0). Drawn once per batch so other inputs can drop the same ones."""
+        if not (self.training and self.dropout > 0):
+            return None
+        return torch.rand(batch, device=device) >= self.dropout
 
     @staticmethod
     def null_like(emb: torch.Tensor) -> torch.Tensor:

@@ -42,7 +42,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
 from . import config as C
-from .dataset import BagClipDataset
+from .dataset import TRAJECTORY_SOURCES, BagClipDataset
 from .autoregressive import AutoregressiveWorldModel
 from .world_model import DiffDreamer, WorldModelBase
 
@@ -115,7 +115,14 @@ class Args:
     current one, loss.context_dropout); < 0 = the preset's."""
     init_from: str = ''
     """Fresh runs: start from the weights of this model.pt (same --model and --preset; e.g. to
-    fine-tune on new data), with a new optimizer at step 0 ('' = a random init; --resume wins)."""
+    fine-tune on new data), with a new optimizer at step 0 ('' = a random init; --resume wins).
+    A model without the plan-warp guide may start a --plan-warp run (its new input weights at zero)."""
+    plan_warp: bool = False
+    """Give the denoiser the current frame warped to the trajectory's camera poses as extra input
+    channels of the future frames (config.plan_warp, plan_warp.py)."""
+    trajectory: str = 'plan'
+    """What a clip is conditioned on: 'plan' (the plan of its step t) or 'driven' (the ego's recorded
+    path over the horizon, from odom; dataset.py)."""
 
 
 def parse_args(argv=None) -> Args:
@@ -145,6 +152,8 @@ def parse_args(argv=None) -> Args:
         p.error(f'--preset must be tiny, default or large, got {args.preset!r}')
     if args.model not in MODELS:
         p.error(f'--model must be one of {", ".join(MODELS)}, got {args.model!r}')
+    if args.trajectory not in TRAJECTORY_SOURCES:
+        p.error(f'--trajectory must be one of {", ".join(TRAJECTORY_SOURCES)}, got {args.trajectory!r}')
     return args
 
 
@@ -256,7 +265,7 @@ def set_rng_state(st: dict) -> None:
 def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagClipDataset, BagClipDataset, dict]:
     """(train, held-out, description): held out by bag (--val-bags) or by the last N episodes."""
     common = dict(past_frames=cfg.past_frames, horizon=cfg.horizon, size=(cfg.frame_shape[1], cfg.frame_shape[2]),
-                  cache_dir=cache_dir, stride=args.stride)
+                  cache_dir=cache_dir, stride=args.stride, trajectory=args.trajectory)
     full = BagClipDataset(args.bags, **common)
     keys = full.episode_keys()
     if not keys:
@@ -382,6 +391,8 @@ def _train(args: Args, stop_request) -> int:
         if args.context_dropout > 0 and args.model != 'diffdreamer':
             raise SystemExit('train_world_model: --context-dropout is implemented for --model diffdreamer only')
         cfg = _override(cfg, '--context-dropout', 'loss', context_dropout=args.context_dropout)
+    if args.plan_warp:
+        cfg = cfg.replace(plan_warp=True)
     cache_dir = args.cache_dir or 'auto'
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 fills the cache first
@@ -405,9 +416,9 @@ def _train(args: Args, stop_request) -> int:
             raise SystemExit(f'train_world_model: --resume but {state_path} does not exist')
         st = torch.load(state_path, map_location=device, weights_only=True)
         saved = st.get('args', {})
-        for key in ('model', 'preset'):
+        for key in ('model', 'preset', 'plan_warp'):
             if saved.get(key, getattr(Args, key)) != getattr(args, key):
-                raise SystemExit(f'train_world_model: {state_path} was trained with --{key} {saved.get(key)!r}, '
+                raise SystemExit(f'train_world_model: {state_path} was trained with --{key.replace("_", "-")} {saved.get(key)!r}, '
                                  f'not {getattr(args, key)!r}')
         model.load_state_dict(st['model'])
         opt.load_state_dict(st['optimizer'])
@@ -417,7 +428,7 @@ def _train(args: Args, stop_request) -> int:
     elif args.init_from:
         from .checkpoint import CheckpointError
         try:
-            model.load_weights(args.init_from, map_location=device)
+            model.load_weights(args.init_from, map_location=device, add_guide=True)
         except (CheckpointError, OSError) as exc:
             raise SystemExit(f'train_world_model: --init-from: {exc}') from exc
         say(f'weights initialised from {args.init_from}')

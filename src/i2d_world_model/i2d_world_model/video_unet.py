@@ -4,7 +4,9 @@ The clip holds F = P+1+H frames: the first P+1 are the clean context (noise leve
 are the noisy future frames being denoised (NOTES section 5's reading of the paper). Per frame:
 
 - input channels: the (preconditioned) frame itself, plus the current frame (clip index P)
-  concatenated on channels, SVD style, so every frame sees the latest real observation;
+  concatenated on channels, SVD style, so every frame sees the latest real observation, plus
+  `guide_channels` per-frame guide channels when the model has them (plan_warp.py: the current
+  frame warped to the trajectory's pose of that frame, and its mask);
 - a per-frame conditioning vector e_f (cond_dim) =
       noise embedding of c_noise(sigma_f)   for future frames,
       a learned "context" embedding         for the context frames (sigma = 0),
@@ -162,14 +164,18 @@ class VideoUNet(nn.Module):
         is_context: (B, F) bool, True for the clean context frames.
         current: (B, 3, h, w) the current frame in [-1, 1], concatenated to every frame.
         traj_emb: (B, H, D) Fourier trajectory embedding (zeros = no trajectory).
+        guide: (B, F, guide_channels, h, w) per-frame guide channels (None = zeros), appended after
+               the current frame (so a stem trained without them maps onto the first channels).
     """
 
-    def __init__(self, cfg: VideoUNetConfig, n_frames: int, horizon: int, traj_dim: int, in_channels: int = 3):
+    def __init__(self, cfg: VideoUNetConfig, n_frames: int, horizon: int, traj_dim: int, in_channels: int = 3,
+                 guide_channels: int = 0):
         super().__init__()
         self.cfg = cfg
         self.n_frames = n_frames
         self.horizon = horizon
         self.in_channels = in_channels
+        self.guide_channels = guide_channels
         p = cfg.patch_size
         ch = cfg.channels
         e = cfg.cond_dim
@@ -181,7 +187,7 @@ class VideoUNet(nn.Module):
             return TemporalConv(c, cfg.temporal_kernel, g)
 
         self.cond = FrameConditioning(e, n_frames, horizon, traj_dim)
-        self.stem = nn.Conv2d(2 * in_channels * p * p, ch[0], 3, padding=1)
+        self.stem = nn.Conv2d((2 * in_channels + guide_channels) * p * p, ch[0], 3, padding=1)
 
         self.down_blocks = nn.ModuleList()
         self.down_temporal = nn.ModuleList()
@@ -222,14 +228,24 @@ class VideoUNet(nn.Module):
         nn.init.zeros_(self.out_conv.bias)
 
     def forward(self, x: torch.Tensor, c_noise: torch.Tensor, is_context: torch.Tensor, current: torch.Tensor,
-                traj_emb: torch.Tensor) -> torch.Tensor:
+                traj_emb: torch.Tensor, guide: torch.Tensor | None = None) -> torch.Tensor:
         b, f, c, h, w = x.shape
         if f != self.n_frames:
             raise ValueError(f'VideoUNet built for {self.n_frames} frames, got {f}')
         p = self.cfg.patch_size
         e = self.cond(c_noise, is_context, traj_emb).reshape(b * f, -1)  # (B*F, E)
         cur = current.unsqueeze(1).expand(b, f, c, h, w)
-        z = torch.cat([x, cur], dim=2).reshape(b * f, 2 * c, h, w)  # (B*F, 2C, h, w)
+        parts = [x, cur]
+        if self.guide_channels:
+            g = self.guide_channels
+            if guide is None:
+                guide = x.new_zeros(b, f, g, h, w)
+            elif tuple(guide.shape) != (b, f, g, h, w):
+                raise ValueError(f'guide must have shape {(b, f, g, h, w)}, got {tuple(guide.shape)}')
+            parts.append(guide.to(x.dtype))
+        elif guide is not None:
+            raise ValueError('this network has no guide channels')
+        z = torch.cat(parts, dim=2).reshape(b * f, -1, h, w)  # (B*F, 2C [+ G], h, w)
         if p > 1:
             z = F.pixel_unshuffle(z, p)  # (B*F, 2C*p*p, h/p, w/p)
         z = self.stem(z)

@@ -10,8 +10,10 @@
 One clip of P+1+H frames is denoised at once (all H futures together, no one-step rollout): the
 P+1 clean context frames sit at noise level 0 and are restored before every sampler step, the
 current frame is concatenated on channels to every frame, and the trajectory's Fourier embedding
-steers every frame through adaptive GroupNorm (video_unet.py). EDM preconditioning and the
-few-step sampler are in edm.py, the loss terms in losses.py, the reward head in reward_head.py.
+steers every frame through adaptive GroupNorm (video_unet.py). With `config.plan_warp` each future
+frame also gets the current frame warped to the trajectory's camera pose there, and its mask, as
+input channels (plan_warp.py). EDM preconditioning and the few-step sampler are in edm.py, the
+loss terms in losses.py, the reward head in reward_head.py.
 
 Pixel space, decided by measurement (`python -m i2d_world_model.bench`; torch 2.13 CPU, 2 threads
 of this project's shared 2-core Xeon; other jobs shared the cores, so the figures are the min over
@@ -51,6 +53,7 @@ from .config import WorldModelConfig, default
 from .edm import Denoiser, sample, sample_training_sigma
 from .fourier import TrajectoryEmbedding
 from .losses import world_model_loss
+from .plan_warp import GUIDE_CHANNELS, PlanWarp, poses_from_waypoints
 from .reward_head import RewardHead, StateEncoder
 from .video_unet import VideoUNet
 
@@ -95,6 +98,34 @@ class WorldModelBase(nn.Module):
         self.config = config if config is not None else default()
         self.traj_embed = TrajectoryEmbedding(self.config.trajectory)
         self.reward_head = RewardHead(self.config, state_encoder)
+        cfg = self.config
+        self.warp = PlanWarp(cfg.warp, cfg.image_height, cfg.image_width) if cfg.plan_warp else None
+
+    @property
+    def guide_channels(self) -> int:
+        """Per-frame guide channels of the denoiser (plan_warp.GUIDE_CHANNELS with plan_warp, else 0)."""
+        return GUIDE_CHANNELS if self.warp is not None else 0
+
+    def guide_from_poses(self, current: torch.Tensor, poses: torch.Tensor, keep: torch.Tensor | None = None
+                         ) -> torch.Tensor | None:
+        """The plan-warp channels of a clip of P+1+K frames, (B, P+1+K, 4, h, w), or None without plan_warp.
+
+        Past frames: zeros; the current frame (B, 3, h, w): itself with mask 1 (pose 0 is the
+        identity); future frame k: the current frame warped to poses[:, k] (B, K, 3)
+        (plan_warp.PlanWarp). Samples with keep False (dropped trajectory) get zeros on their
+        future frames, the null guide."""
+        if self.warp is None:
+            return None
+        future = self.warp.warp(current, poses)  # (B, K, 4, h, w)
+        if keep is not None:
+            future = future * keep.to(future.dtype).view(-1, 1, 1, 1, 1)
+        now = torch.cat([current, torch.ones_like(current[:, :1])], dim=1).unsqueeze(1)  # (B, 1, 4, h, w)
+        past = future.new_zeros(current.shape[0], self.config.past_frames, *future.shape[2:])
+        return torch.cat([past, now, future], dim=1)
+
+    def poses(self, trajectory: torch.Tensor) -> torch.Tensor:
+        """(B, H, 3) ego poses along the trajectory (plan_warp.poses_from_waypoints with the config's lag)."""
+        return poses_from_waypoints(trajectory, self.config.warp.heading_lag_m)
 
     @property
     def device(self) -> torch.device:
@@ -127,18 +158,22 @@ class WorldModelBase(nn.Module):
         return r
 
     # --------------------------------------------------------------------------------- sampling
-    def denoise_fn(self, current: torch.Tensor, traj_emb: torch.Tensor, guidance_scale: float | None = None):
+    def denoise_fn(self, current: torch.Tensor, traj_emb: torch.Tensor, guidance_scale: float | None = None,
+                   guide: torch.Tensor | None = None, null_guide: torch.Tensor | None = None):
         """D(clip; sigma) for the sampler (self.denoiser), with classifier-free guidance on the trajectory
-        when guidance_scale (default config.edm.guidance_scale) != 1."""
+        when guidance_scale (default config.edm.guidance_scale) != 1; `guide` / `null_guide` are the
+        plan-warp channels with and without the trajectory (None: the model has none)."""
         if guidance_scale is None:
             guidance_scale = self.config.edm.guidance_scale
+        extra = () if guide is None else (guide,)
         if guidance_scale == 1.0:
-            return lambda clip, sig: self.denoiser(clip, sig, current, traj_emb)
+            return lambda clip, sig: self.denoiser(clip, sig, current, traj_emb, *extra)
         null = TrajectoryEmbedding.null_like(traj_emb)
+        guides = () if guide is None else (torch.cat([guide, null_guide]),)
 
         def guided(clip, sig):
             both = self.denoiser(torch.cat([clip, clip]), torch.cat([sig, sig]), torch.cat([current, current]),
-                                 torch.cat([traj_emb, null]))
+                                 torch.cat([traj_emb, null]), *guides)
             cond, uncond = both.chunk(2)
             return uncond + guidance_scale * (cond - uncond)
         return guided
@@ -149,11 +184,12 @@ class WorldModelBase(nn.Module):
         return ckpt.save_checkpoint(path, self, self.kind, self.config,
                                     self.reward_head.external_encoder is not None, extra)
 
-    def load_weights(self, path: str | os.PathLike, map_location=None) -> dict[str, Any]:
-        """Load a checkpoint into this model; CheckpointError if incompatible. Returns its 'extra'."""
+    def load_weights(self, path: str | os.PathLike, map_location=None, add_guide: bool = False) -> dict[str, Any]:
+        """Load a checkpoint into this model; CheckpointError if incompatible. Returns its 'extra'.
+        add_guide: also from a checkpoint without this model's plan-warp guide (checkpoint.load_state)."""
         payload = ckpt.read_checkpoint(path, self.kind, map_location or self.device)
         ckpt.check_encoder(path, payload, self.reward_head.external_encoder is not None)
-        ckpt.load_state(self, path, payload, self.config)
+        ckpt.load_state(self, path, payload, self.config, add_guide=add_guide)
         return payload.get('extra', {})
 
     @classmethod
@@ -175,8 +211,16 @@ class DiffDreamer(WorldModelBase):
     def __init__(self, config: WorldModelConfig | None = None, state_encoder: StateEncoder | None = None):
         super().__init__(config, state_encoder)
         cfg = self.config
-        net = VideoUNet(cfg.unet, n_frames=cfg.clip_frames, horizon=cfg.horizon, traj_dim=cfg.trajectory.embed_dim)
+        net = VideoUNet(cfg.unet, n_frames=cfg.clip_frames, horizon=cfg.horizon, traj_dim=cfg.trajectory.embed_dim,
+                        guide_channels=self.guide_channels)
         self.denoiser = Denoiser(net, cfg.edm)
+
+    def guide(self, current: torch.Tensor, trajectory: torch.Tensor,
+              keep: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The clip's plan-warp channels for `trajectory` (guide_from_poses), None without plan_warp."""
+        if self.warp is None:
+            return None
+        return self.guide_from_poses(current, self.poses(trajectory), keep)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """L_M on a training batch.
@@ -199,7 +243,9 @@ class DiffDreamer(WorldModelBase):
             context = torch.where(still.view(-1, 1, 1, 1, 1), x[:, n_ctx - 1:n_ctx].expand_as(context), context)
         x_noisy = torch.cat([context, noisy_future], dim=1)
         sig = torch.cat([sigma.new_zeros(b, n_ctx), sigma[:, None].expand(b, cfg.horizon)], dim=1)  # (B, F)
-        denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(traj))
+        keep = self.traj_embed.sample_keep(b, x.device)  # trajectory dropout, shared by embedding and guide
+        emb = self.traj_embed(traj, keep=keep)
+        denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], emb, self.guide(x[:, n_ctx - 1], traj, keep))
         r_pred = r_true = None
         if batch.get('rewards') is not None:
             r_true = self._rewards(batch['rewards'], b)
@@ -229,7 +275,10 @@ class DiffDreamer(WorldModelBase):
         with eval_mode(self):
             x_ctx = frames_to_float(ctx)
             emb = self.traj_embed(traj)
-            fn = self.denoise_fn(x_ctx[:, -1], emb)
+            guide = self.guide(x_ctx[:, -1], traj)
+            null_guide = None if guide is None else self.guide(x_ctx[:, -1], traj, torch.zeros(len(traj), dtype=torch.bool,
+                                                                                                    device=traj.device))
+            fn = self.denoise_fn(x_ctx[:, -1], emb, guide=guide, null_guide=null_guide)
             clip = frames_to_uint8(sample(fn, x_ctx, cfg.horizon, cfg.edm, gen, n_steps, sampler))
             rewards = self.reward_head(clip, traj).float()
         out = {'frames': clip[:, cfg.context_frames:], 'rewards': rewards}
