@@ -3,6 +3,7 @@
     python -m i2d_world_model.bench --preset default --threads 2
     python -m i2d_world_model.bench --preset default --model autoregressive
     python -m i2d_world_model.bench --latent-probe      # the latent-space alternative, latency only
+    python -m i2d_world_model.bench --plan-warp-cost    # imagine with vs without the plan-warp guide, interleaved
 
 Timings are min and median over repeats (the machine's cores are shared; the min is the
 uncontended cost). Weights are random: cost does not depend on them.
@@ -107,6 +108,33 @@ def latent_probe(repeats: int = 10) -> dict:
             'params_ae': sum(p.numel() for p in ae.parameters()), 'imagine_b1_ms': (mn * 1e3, md * 1e3)}
 
 
+def plan_warp_cost(repeats: int = 20, batch: int = 1) -> dict:
+    """Imagine latency of the default DiffDreamer without and with the plan-warp guide, the two
+    calls alternating (so both see the same machine load), and the guide's own cost."""
+    plain, warped = DiffDreamer(C.default()).eval(), DiffDreamer(C.default().replace(plan_warp=True)).eval()
+    ctx, traj = _inputs(plain.config, batch)
+    traj[..., 1] = torch.linspace(0, 1.5, plain.config.horizon)
+    cur = ctx[:, -1].float() / 127.5 - 1
+    ts = {'without': [], 'with': [], 'guide': []}
+    with torch.no_grad():
+        for i in range(repeats + 1):
+            for name, model in (('without', plain), ('with', warped)):
+                t = time.perf_counter()
+                model.imagine(ctx, traj, seed=0)
+                if i:
+                    ts[name].append(time.perf_counter() - t)
+            t = time.perf_counter()
+            warped.guide(cur, traj)
+            if i:
+                ts['guide'].append(time.perf_counter() - t)
+    out = {}
+    for name, v in ts.items():
+        v.sort()
+        out[f'{name}_ms'] = (v[0] * 1e3, v[len(v) // 2] * 1e3)
+    out['ratio_of_medians'] = out['with_ms'][1] / out['without_ms'][1]
+    return out
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--preset', default='default', choices=sorted(C.PRESETS))
@@ -114,13 +142,19 @@ def main(argv=None) -> None:
     ap.add_argument('--threads', type=int, default=2)
     ap.add_argument('--repeats', type=int, default=10)
     ap.add_argument('--latent-probe', action='store_true')
+    ap.add_argument('--plan-warp', action='store_true', help='bench the preset with config.plan_warp on')
+    ap.add_argument('--plan-warp-cost', action='store_true',
+                    help='imagine (batch 1, default preset) with and without the plan-warp guide, alternating')
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.latent_probe:
         res = latent_probe(args.repeats)
+    elif args.plan_warp_cost:
+        res = plan_warp_cost(args.repeats)
     else:
         cls = DiffDreamer if args.model == 'diffdreamer' else AutoregressiveWorldModel
-        res = bench_model(cls(C.PRESETS[args.preset]()), repeats=args.repeats)
+        cfg = C.PRESETS[args.preset]()
+        res = bench_model(cls(cfg.replace(plan_warp=True) if args.plan_warp else cfg), repeats=args.repeats)
     for k, v in res.items():
         if isinstance(v, tuple):
             print(f'{k:28s} min {v[0]:9.1f}  median {v[1]:9.1f}')

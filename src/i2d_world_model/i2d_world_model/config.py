@@ -6,10 +6,12 @@ checkpoint stores): `to_dict()` gives only ints, floats, strings, bools and list
 class lists in `ADDED_LATER` (fields added after checkpoints were written: absent = the default).
 
 Three presets:
-- `tiny()`: 16x16 frames, about 43 k parameters, for the unit tests (seconds).
+- `tiny()`: 16x16 frames, about 43 k parameters, for the unit tests (seconds); the paper's
+  conditioning only (no plan-warp guide).
 - `default()`: 64x64 pixel space, sized for this project's 2-core CPU (module docstring of
-  `world_model.py` has the measured numbers).
-- `large()`: a wider full-resolution network for a GPU.
+  `world_model.py` has the measured numbers), with the plan-warp guide (plan_warp.py; without it
+  the trajectory was ignored at this training budget, docs/world_model_training.md).
+- `large()`: a wider full-resolution network for a GPU, with the plan-warp guide.
 """
 
 from __future__ import annotations
@@ -307,13 +309,15 @@ def tiny() -> WorldModelConfig:
 
 
 def default() -> WorldModelConfig:
-    """CPU preset: 64x64 pixel space, 2x2 patches, channels (32, 64, 96), temporal attention at 16x16 and 8x8."""
-    return WorldModelConfig()
+    """CPU preset: 64x64 pixel space, 2x2 patches, channels (32, 64, 96), temporal attention at 16x16 and 8x8,
+    plan-warp guide on."""
+    return WorldModelConfig(plan_warp=True)
 
 
 def large() -> WorldModelConfig:
     """GPU preset: full resolution (no patching), wider and deeper, temporal attention below 64x64."""
     return WorldModelConfig(
+        plan_warp=True,
         unet=VideoUNetConfig(patch_size=1, channels=(64, 128, 256, 256), blocks_per_level=2,
                              temporal_from_level=1, temporal_heads=8, cond_dim=256, norm_groups=32),
         reward=RewardHeadConfig(hidden=256, fallback_encoder_channels=32),

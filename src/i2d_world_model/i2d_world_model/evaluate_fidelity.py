@@ -266,11 +266,12 @@ def plot_fidelity(fid: list[dict], ctl: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.4))
     panels = [('psnr_db', 'PSNR (dB)', fid), ('ssim', 'SSIM', fid), ('reward_abs_err', '|r_hat - r|', fid),
               ('frac_correct', 'controllability: fraction correct', ctl)]
+    colors = {name: f'C{i}' for i, name in enumerate(dict.fromkeys(r['model'] for r in fid + ctl))}
     for ax, (key, title, rows) in zip(axes, panels):
         for name in dict.fromkeys(r['model'] for r in rows):
             pts = [(r['step'], r[key]) for r in rows if r['model'] == name and np.isfinite(r[key])]
             if pts and not (key == 'frac_correct' and name == 'copy_last'):
-                ax.plot(*zip(*pts), marker='o', ms=3, label=name)
+                ax.plot(*zip(*pts), marker='o', ms=3, label=name, color=colors[name])
         ax.set_title(title, fontsize=9)
         ax.set_xlabel('horizon step k (policy steps ahead)', fontsize=8)
         ax.grid(alpha=0.3)

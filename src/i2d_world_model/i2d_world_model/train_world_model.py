@@ -117,10 +117,11 @@ class Args:
     """Fresh runs: start from the weights of this model.pt (same --model and --preset; e.g. to
     fine-tune on new data), with a new optimizer at step 0 ('' = a random init; --resume wins).
     A model without the plan-warp guide may start a --plan-warp run (its new input weights at zero)."""
-    plan_warp: bool = False
-    """Give the denoiser the current frame warped to the trajectory's camera poses as extra input
-    channels of the future frames (config.plan_warp, plan_warp.py)."""
-    trajectory: str = 'plan'
+    plan_warp: str = 'preset'
+    """'on' / 'off': give the denoiser the current frame warped to the trajectory's camera poses as
+    extra input channels of the future frames (config.plan_warp, plan_warp.py); 'preset' = the
+    preset's (default and large: on, tiny: off)."""
+    trajectory: str = 'driven'
     """What a clip is conditioned on: 'plan' (the plan of its step t) or 'driven' (the ego's recorded
     path over the horizon, from odom; dataset.py)."""
 
@@ -152,6 +153,8 @@ def parse_args(argv=None) -> Args:
         p.error(f'--preset must be tiny, default or large, got {args.preset!r}')
     if args.model not in MODELS:
         p.error(f'--model must be one of {", ".join(MODELS)}, got {args.model!r}')
+    if args.plan_warp not in ('preset', 'on', 'off'):
+        p.error(f'--plan-warp must be preset, on or off, got {args.plan_warp!r}')
     if args.trajectory not in TRAJECTORY_SOURCES:
         p.error(f'--trajectory must be one of {", ".join(TRAJECTORY_SOURCES)}, got {args.trajectory!r}')
     return args
@@ -269,7 +272,9 @@ def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagCl
     full = BagClipDataset(args.bags, **common)
     keys = full.episode_keys()
     if not keys:
-        raise SystemExit(f'train_world_model: no clips in {args.bags} (skipped bags: {full.skipped})')
+        hint = ('; with --trajectory driven every clip needs the odom topic in its bag, --trajectory plan does not'
+                if args.trajectory == 'driven' else '')
+        raise SystemExit(f'train_world_model: no clips in {args.bags} (skipped bags: {full.skipped}){hint}')
     if args.val_bags:
         names = set(args.val_bags.split(','))
         val_keys = {k for k in keys if k[0] in names}
@@ -391,8 +396,8 @@ def _train(args: Args, stop_request) -> int:
         if args.context_dropout > 0 and args.model != 'diffdreamer':
             raise SystemExit('train_world_model: --context-dropout is implemented for --model diffdreamer only')
         cfg = _override(cfg, '--context-dropout', 'loss', context_dropout=args.context_dropout)
-    if args.plan_warp:
-        cfg = cfg.replace(plan_warp=True)
+    if args.plan_warp != 'preset':
+        cfg = cfg.replace(plan_warp=args.plan_warp == 'on')
     cache_dir = args.cache_dir or 'auto'
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 fills the cache first
@@ -416,11 +421,15 @@ def _train(args: Args, stop_request) -> int:
             raise SystemExit(f'train_world_model: --resume but {state_path} does not exist')
         st = torch.load(state_path, map_location=device, weights_only=True)
         saved = st.get('args', {})
-        for key in ('model', 'preset', 'plan_warp'):
+        for key in ('model', 'preset'):
             if saved.get(key, getattr(Args, key)) != getattr(args, key):
-                raise SystemExit(f'train_world_model: {state_path} was trained with --{key.replace("_", "-")} {saved.get(key)!r}, '
+                raise SystemExit(f'train_world_model: {state_path} was trained with --{key} {saved.get(key)!r}, '
                                  f'not {getattr(args, key)!r}')
-        model.load_state_dict(st['model'])
+        try:
+            model.load_state_dict(st['model'])
+        except RuntimeError as exc:  # e.g. the preset's plan_warp changed since, or --plan-warp differs
+            raise SystemExit(f'train_world_model: {state_path} does not fit this model (was it trained with '
+                             f'another --plan-warp?): {str(exc).splitlines()[0]}') from exc
         opt.load_state_dict(st['optimizer'])
         step, epoch, epoch_pos = int(st['step']), int(st['epoch']), int(st.get('epoch_pos', 0))
         set_rng_state(st['rng'][rank] if isinstance(st['rng'], list) and rank < len(st['rng']) else st['rng'][0])
