@@ -154,3 +154,27 @@ def test_old_config_dicts_load_without_the_guide():
     assert cfg.plan_warp is False and cfg.warp == C.PlanWarpConfig()
     with pytest.raises(C.ConfigError, match='heading_lag_m'):
         C.PlanWarpConfig(heading_lag_m=-1.0)
+
+
+@pytest.mark.parametrize('cls', [DiffDreamer, AutoregressiveWorldModel])
+def test_guidance_pairs_the_guide_with_a_null_guide(cls, randomize):
+    import dataclasses
+
+    cfg = C.tiny().replace(plan_warp=True)
+    cfg = cfg.replace(edm=dataclasses.replace(cfg.edm, guidance_scale=2.0))
+    model = randomize(cls(cfg))
+    seen = []
+    orig = model.denoiser.forward
+
+    def spy(x, sigma, current, emb, guide=None):
+        seen.append((emb.clone(), guide.clone()))
+        return orig(x, sigma, current, emb, guide)
+    model.denoiser.forward = spy
+    batch = make_batch(cfg)
+    model.imagine(batch['frames'][:, :cfg.context_frames], batch['trajectory'], seed=0, n_steps=1)
+    n = cfg.context_frames
+    for emb, guide in seen:  # one call per sampler step: [conditional; unconditional] stacked on the batch
+        cond, uncond = guide.chunk(2)
+        assert cond[:, n:].abs().sum() > 0 and torch.all(uncond[:, n:] == 0)
+        torch.testing.assert_close(uncond[:, :n], cond[:, :n])
+        assert torch.all(emb.chunk(2)[1] == 0)

@@ -90,13 +90,8 @@ class AutoregressiveWorldModel(WorldModelBase):
         with eval_mode(self):
             for i in range(cfg.horizon):
                 window = frames_to_float(clip[:, -cfg.context_frames:])
-                guide = null_guide = None
-                if motion is not None:
-                    guide = self.guide_from_poses(window[:, -1], motion[:, i:i + 1])
-                    null_guide = self.guide_from_poses(window[:, -1], motion[:, i:i + 1], torch.zeros_like(
-                        traj[:, 0, 0], dtype=torch.bool))
-                fn = self.denoise_fn(window[:, -1], self.traj_embed(steps[:, i:i + 1]), guide=guide,
-                                     null_guide=null_guide)
+                guide = None if motion is None else self.guide_from_poses(window[:, -1], motion[:, i:i + 1])
+                fn = self.denoise_fn(window[:, -1], self.traj_embed(steps[:, i:i + 1]), guide=guide)
                 new = sample(fn, window, 1, cfg.edm, gen, n_steps, sampler)[:, -1:]
                 clip = torch.cat([clip, frames_to_uint8(new)], dim=1)
             rewards = self.reward_head(clip, traj).float()

@@ -159,17 +159,22 @@ class WorldModelBase(nn.Module):
 
     # --------------------------------------------------------------------------------- sampling
     def denoise_fn(self, current: torch.Tensor, traj_emb: torch.Tensor, guidance_scale: float | None = None,
-                   guide: torch.Tensor | None = None, null_guide: torch.Tensor | None = None):
+                   guide: torch.Tensor | None = None):
         """D(clip; sigma) for the sampler (self.denoiser), with classifier-free guidance on the trajectory
-        when guidance_scale (default config.edm.guidance_scale) != 1; `guide` / `null_guide` are the
-        plan-warp channels with and without the trajectory (None: the model has none)."""
+        when guidance_scale (default config.edm.guidance_scale) != 1; `guide` holds the clip's plan-warp
+        channels (guide_from_poses; None: the model has none), whose unconditional branch has its
+        future frames zeroed as in trajectory dropout."""
         if guidance_scale is None:
             guidance_scale = self.config.edm.guidance_scale
         extra = () if guide is None else (guide,)
         if guidance_scale == 1.0:
             return lambda clip, sig: self.denoiser(clip, sig, current, traj_emb, *extra)
         null = TrajectoryEmbedding.null_like(traj_emb)
-        guides = () if guide is None else (torch.cat([guide, null_guide]),)
+        guides = ()
+        if guide is not None:
+            null_guide = guide.clone()
+            null_guide[:, self.config.context_frames:] = 0
+            guides = (torch.cat([guide, null_guide]),)
 
         def guided(clip, sig):
             both = self.denoiser(torch.cat([clip, clip]), torch.cat([sig, sig]), torch.cat([current, current]),
@@ -275,10 +280,7 @@ class DiffDreamer(WorldModelBase):
         with eval_mode(self):
             x_ctx = frames_to_float(ctx)
             emb = self.traj_embed(traj)
-            guide = self.guide(x_ctx[:, -1], traj)
-            null_guide = None if guide is None else self.guide(x_ctx[:, -1], traj, torch.zeros(len(traj), dtype=torch.bool,
-                                                                                                    device=traj.device))
-            fn = self.denoise_fn(x_ctx[:, -1], emb, guide=guide, null_guide=null_guide)
+            fn = self.denoise_fn(x_ctx[:, -1], emb, guide=self.guide(x_ctx[:, -1], traj))
             clip = frames_to_uint8(sample(fn, x_ctx, cfg.horizon, cfg.edm, gen, n_steps, sampler))
             rewards = self.reward_head(clip, traj).float()
         out = {'frames': clip[:, cfg.context_frames:], 'rewards': rewards}
