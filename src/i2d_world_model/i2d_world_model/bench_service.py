@@ -2,8 +2,10 @@
 batched imagination throughput, training throughput and peak memory.
 
     python -m i2d_world_model.bench_service --preset default --threads 2 --out docs/benchmarks/world_model.md
+    python -m i2d_world_model.bench_service --checkpoint runs/wm/x/model.pt --separate-process --threads 1
 
-- service: the `diffdreamer` node (random init of the preset, same cost as trained weights) and a
+- service: the `diffdreamer` node (random init of the preset, same cost as trained weights, or
+  `--checkpoint`: a trained model, e.g. to compare two configurations) and a
   client node in one process, spun by a MultiThreadedExecutor on a background thread, loopback
   DDS on a free domain id; one request = P+1 rgb8 frames + an H-pose Path, round trip measured
   from call_async to the response (includes message (de)serialisation, decode, imagine, encode).
@@ -133,7 +135,12 @@ def bench_train(model: DiffDreamer, batch: int, repeats: int) -> dict:
             'rss_after_train': _maxrss_mib()}
 
 
-def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp32') -> dict:
+def _model_params(preset: str, checkpoint: str) -> dict:
+    """The node's parameters that choose its model: a checkpoint, or a random init of the preset."""
+    return {'checkpoint': checkpoint} if checkpoint else {'allow_random_init': True, 'preset': preset}
+
+
+def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp32', checkpoint: str = '') -> dict:
     """Round trips of one imagine request through world_model/imagine (in-process node + client)."""
     from i2d_common.dds import apply_to_process, free_domain_id
     apply_to_process(free_domain_id())
@@ -152,7 +159,7 @@ def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp3
     node = peer = ex = spin = None
     try:
         node = DiffDreamerNode(context=ctx, parameter_overrides=[
-            Parameter('allow_random_init', value=True), Parameter('preset', value=preset),
+            *(Parameter(k, value=v) for k, v in _model_params(preset, checkpoint).items()),
             Parameter('threads', value=threads), Parameter('warmup', value=1), Parameter('log_period', value=3600.0),
             Parameter('precision', value=precision)])
         cfg = node.server.model.config
@@ -209,7 +216,7 @@ def bench_service(preset: str, threads: int, repeats: int, precision: str = 'fp3
 
 
 def bench_service_process(preset: str, threads: int, repeats: int, precision: str = 'fp32',
-                          start_timeout: float = 120.0) -> dict:
+                          start_timeout: float = 120.0, checkpoint: str = '') -> dict:
     """Round trips to a `diffdreamer` node running in a process of its own (as a deployment runs
     it): the client alone in this process, spun in the calling thread."""
     import subprocess
@@ -230,8 +237,8 @@ def bench_service_process(preset: str, threads: int, repeats: int, precision: st
     from .diffdreamer_node import SERVICE
 
     exe = os.path.join(get_package_prefix('i2d_world_model'), 'lib', 'i2d_world_model', 'diffdreamer')
-    params = {'allow_random_init': 'true', 'preset': preset, 'threads': str(threads), 'warmup': '1',
-              'precision': precision, 'log_period': '3600.0'}
+    params = {**{k: str(v).lower() if isinstance(v, bool) else v for k, v in _model_params(preset, checkpoint).items()},
+              'threads': str(threads), 'warmup': '1', 'precision': precision, 'log_period': '3600.0'}
     cmd = [str(exe), '--ros-args'] + [a for k, v in params.items() for a in ('-p', f'{k}:={v}')]
     log = tempfile.NamedTemporaryFile(prefix='i2d-bench-diffdreamer-', suffix='.log', delete=False)
     proc = subprocess.Popen(cmd, env=ros_environment(domain), stdout=log, stderr=subprocess.STDOUT)
@@ -239,7 +246,7 @@ def bench_service_process(preset: str, threads: int, repeats: int, precision: st
     rclpy.init(context=ctx)
     peer = None
     try:
-        cfg = C.PRESETS[preset]()
+        cfg = DiffDreamer.load(checkpoint).config if checkpoint else C.PRESETS[preset]()
         peer = Node('bench_client', context=ctx)
         client = peer.create_client(ImagineFutures, SERVICE)
         ex = SingleThreadedExecutor(context=ctx)
@@ -283,10 +290,11 @@ def report(res: dict, args, command: str) -> str:
         f'Measured {res["date"]} with `{command}`',
         '',
         f'Machine: `uname -m` = {res["arch"]}, `nproc` = {res["nproc"]}, torch {torch.__version__}, '
-        f'{args.threads} torch threads, preset `{args.preset}` ({res["params"] / 1e6:.2f} M parameters, '
+        f'{args.threads} torch threads, preset `{args.preset if not args.checkpoint else "of the checkpoint"}` ({res["params"] / 1e6:.2f} M parameters, '
         f'{res["service"]["size"]}, P+1 = {res["service"]["context_frames"]}, H = {res["service"]["horizon"]}, '
-        f'{res["sampler_steps"]} Euler steps), imagine precision **{res["precision"]}** (training: fp32), '
-        'random weights (cost does not depend on them).',
+        f'{res["sampler_steps"]} Euler steps, plan-warp guide {"on" if res["plan_warp"] else "off"}), '
+        f'imagine precision **{res["precision"]}** (training: fp32), '
+        + (f'weights of `{args.checkpoint}`.' if args.checkpoint else 'random weights (cost does not depend on them).'),
         f'`/proc/loadavg` before: `{res["load_before"]}`, after: `{res["load_after"]}` (above ~1 other jobs '
         'shared the 2 cores; the min is then the least-contended run).',
         '',
@@ -340,6 +348,8 @@ def main(argv=None) -> int:
     ap.add_argument('--append', action='store_true', help='append to --out as a further section instead of replacing it')
     ap.add_argument('--separate-process', action='store_true',
                     help='also time requests to a diffdreamer node started as a process of its own')
+    ap.add_argument('--checkpoint', default='', help='serve and time this DiffDreamer checkpoint instead of a random '
+                    'init of --preset')
     ap.add_argument('--precision', default='auto', choices=('auto', 'fp32', 'bf16'),
                     help="imagine precision, as the node's parameter (auto: bf16 where the CPU has it)")
     args = ap.parse_args(argv)
@@ -349,12 +359,13 @@ def main(argv=None) -> int:
            'nproc': os.cpu_count(), 'load_before': _loadavg()}
     from i2d_common.device import resolve_precision
     res['precision'] = resolve_precision(args.precision, torch.device('cpu'))
-    res['service'] = bench_service(args.preset, args.threads, args.repeats, res['precision'])
+    res['service'] = bench_service(args.preset, args.threads, args.repeats, res['precision'], args.checkpoint)
     if args.separate_process:
-        res['process'] = bench_service_process(args.preset, args.threads, args.repeats,
-                                               res['precision'])['service_process']
+        res['process'] = bench_service_process(args.preset, args.threads, args.repeats, res['precision'],
+                                               checkpoint=args.checkpoint)['service_process']
     torch.manual_seed(0)
-    model = DiffDreamer(C.PRESETS[args.preset]()).eval()
+    model = (DiffDreamer.load(args.checkpoint) if args.checkpoint else DiffDreamer(C.PRESETS[args.preset]())).eval()
+    res['plan_warp'] = model.config.plan_warp
     res['params'] = sum(p.numel() for p in model.parameters())
     res['sampler_steps'] = model.config.edm.n_sampling_steps
     res['core'] = bench_core(model, args.repeats, [int(b) for b in args.batches.split(',')], res['precision'])
