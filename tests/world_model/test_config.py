@@ -20,7 +20,8 @@ def test_fixed_facts_of_the_default():
     assert (cfg.image_height, cfg.image_width) == (64, 64)
     assert cfg.past_frames == 5 and cfg.context_frames == 6 and cfg.horizon == 9 and cfg.clip_frames == 15
     assert cfg.space == 'pixel'
-    assert (cfg.edm.sigma_data, cfg.edm.P_mean, cfg.edm.P_std, cfg.edm.n_sampling_steps) == (0.5, -0.4, 1.2, 3)
+    assert (cfg.edm.sigma_data, cfg.edm.P_mean, cfg.edm.P_std, cfg.edm.n_sampling_steps) == (0.5, -0.4, 1.2, 2)
+    assert cfg.plan_warp and not C.tiny().plan_warp
     assert cfg.loss.lambda_structure == 0.1
     assert cfg.trajectory.embed_dim == 2 * (1 + 2 * cfg.trajectory.n_frequencies)
 

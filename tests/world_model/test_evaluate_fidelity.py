@@ -123,3 +123,29 @@ def test_plan_warp_reference_on_rendered_drives():
     warp, copy = evaluate_plan_warp(data, cfg), evaluate_copy_last(data, cfg.context_frames)
     assert np.all(warp['psnr'].mean(0) > copy['psnr'].mean(0) + 2.0), (warp['psnr'].mean(0), copy['psnr'].mean(0))
     assert np.all(warp["shift"] > 0), warp["shift"]
+
+
+def test_steps_override_reaches_the_sampler(tmp_path, monkeypatch):
+    from i2d_world_model.world_model import DiffDreamer
+
+    cfg = C.tiny()
+    wm = tmp_path / 'wm.pt'
+    DiffDreamer(cfg).save(wm)
+    rng = np.random.default_rng(0)
+    clips = tmp_path / 'clips.npz'
+    traj = np.zeros((1, cfg.horizon, 2), np.float32)
+    traj[..., 0] = np.arange(1, cfg.horizon + 1)
+    np.savez(clips, frames=rng.integers(0, 256, (1, cfg.clip_frames, cfg.image_height, cfg.image_width, 3), dtype=np.uint8),
+             trajectory=traj, rewards=np.zeros((1, cfg.horizon), np.float32))
+    seen = []
+    orig = DiffDreamer.imagine
+
+    def spy(self, *a, **k):
+        seen.append(self.config.edm.n_sampling_steps)
+        return orig(self, *a, **k)
+    monkeypatch.setattr(DiffDreamer, 'imagine', spy)
+    assert main(['--checkpoint', str(wm), '--clips', str(clips), '--out', str(tmp_path / 'o'), '--steps', '1',
+                 '--pictures', '0', '--no-plan-warp']) == 0
+    assert seen and set(seen) == {1}
+    with pytest.raises(SystemExit):
+        main(['--checkpoint', str(wm), '--clips', str(clips), '--out', str(tmp_path / 'o'), '--steps', '0'])

@@ -310,8 +310,13 @@ def tiny() -> WorldModelConfig:
 
 def default() -> WorldModelConfig:
     """CPU preset: 64x64 pixel space, 2x2 patches, channels (32, 64, 96), temporal attention at 16x16 and 8x8,
-    plan-warp guide on."""
-    return WorldModelConfig(plan_warp=True)
+    plan-warp guide on, 2 Euler steps per imagine.
+
+    2 steps rather than DIAMOND's 3, measured on held-out exploration drives with the plan-warp
+    models (docs/world_model_training.md): +0.5 dB PSNR and +0.06 SSIM at every horizon step for
+    DiffDreamer, smoother frames with less grain and texture, and 174 ms against 242-251 ms p50
+    per service request (docs/benchmarks/world_model.md)."""
+    return WorldModelConfig(plan_warp=True, edm=EDMConfig(n_sampling_steps=2))
 
 
 def large() -> WorldModelConfig:

@@ -361,6 +361,8 @@ def main(argv=None) -> int:
     ap.add_argument('--guidance', type=float, default=None,
                     help="DiffDreamer's classifier-free guidance scale on the trajectory (edm.guidance_scale; "
                          "default: the checkpoint's; > 1 needs a model trained with trajectory dropout, 2x cost)")
+    ap.add_argument('--steps', type=int, default=None,
+                    help="denoising steps per imagine of both models (edm.n_sampling_steps; default: each checkpoint's)")
     ap.add_argument('--no-copy-last', action='store_true',
                     help="leave out the 'copy_last' reference (the last context frame as every future frame)")
     ap.add_argument('--no-plan-warp', action='store_true',
@@ -384,6 +386,11 @@ def main(argv=None) -> int:
         models.append(('autoregressive', AutoregressiveWorldModel.load(args.baseline).eval()))
     if not models:
         ap.error('give --checkpoint and/or --baseline')
+    if args.steps is not None:
+        if args.steps < 1:
+            ap.error('--steps must be >= 1')
+        for _name, m in models:
+            m.config = dataclasses.replace(m.config, edm=dataclasses.replace(m.config.edm, n_sampling_steps=args.steps))
     cfg = models[0][1].config
     for name, m in models[1:]:
         mc = m.config

@@ -27,6 +27,8 @@ repeats, cross-checked as process CPU time / 2; medians under load ran 1.1x to 1
 - latent alternative (untrained f = 4 conv autoencoder 3x64x64 <-> 4x16x16, 0.1 M parameters, and a
   3.0 M-parameter U-Net at 16x16): 106-109 ms for the same imagine.
 - the autoregressive baseline (autoregressive.py) at the default preset: 0.67-0.76 s per imagine.
+- the default preset imagines with 2 Euler steps since 2026-12-14 (the figures above are for 3;
+  a node request 174 ms p50 at 2 steps against 242-251 ms at 3, docs/benchmarks/world_model.md).
 - the plan-warp guide (on in the default preset since 2026-12-14): 1.9-2.4 ms per imagine at batch
   1, and the imagine 1.04x the time of the same network without it (medians of 20 alternating
   calls, one thread beside a training job: `python -m i2d_world_model.bench --plan-warp-cost
