@@ -13,6 +13,7 @@
   <exec_depend>i2d_interfaces</exec_depend>
   <exec_depend>i2d_common</exec_depend>
   <exec_depend>i2d_sim_bridge</exec_depend>
+  <exec_depend>i2d_control</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

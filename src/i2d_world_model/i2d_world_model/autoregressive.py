@@ -65,7 +65,7 @@ class AutoregressiveWorldModel(WorldModelBase):
         keep = self.traj_embed.sample_keep(b, x.device)
         guide = None
         if self.warp is not None:
-            motion = relative_poses(self.poses(traj))[torch.arange(b, device=frames.device), j][:, None]  # (B, 1, 3)
+            motion = relative_poses(self.warp.poses(traj))[torch.arange(b, device=frames.device), j][:, None]  # (B, 1, 3)
             guide = self.guide_from_poses(x[:, n_ctx - 1], motion, keep)
         denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(step, keep=keep), guide)
         r_pred = r_true = None
@@ -84,7 +84,7 @@ class AutoregressiveWorldModel(WorldModelBase):
         ctx = self._frames(context, cfg.context_frames, 'context')
         traj = self._trajectory(trajectory, ctx.shape[0])
         steps = actions_from_trajectory(traj)  # (B, H, 2)
-        motion = relative_poses(self.poses(traj)) if self.warp is not None else None  # (B, H, 3)
+        motion = relative_poses(self.warp.poses(traj)) if self.warp is not None else None  # (B, H, 3)
         gen = make_generator(seed, self.device)
         clip = ctx
         with eval_mode(self):

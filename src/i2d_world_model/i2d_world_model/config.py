@@ -21,6 +21,11 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+from i2d_sim_bridge.camera import CameraConfig
+
+_CAMERA = CameraConfig()
+"""The bridge's default camera: the plan warp's defaults are its mount and optics."""
+
 
 class ConfigError(ValueError):
     """A configuration value, or a stored configuration dict, is invalid."""
@@ -214,15 +219,15 @@ class PlanWarpConfig(_DictMixin):
     i2d_sim_bridge.camera.CameraConfig; fx follows from fov_deg and the model's frame width) and the
     ego's heading response to its path."""
 
-    fov_deg: float = 90.0
+    fov_deg: float = _CAMERA.fov_deg
     """Horizontal field of view [deg]."""
-    mount_x: float = 1.0
+    mount_x: float = _CAMERA.mount_x
     """Camera position in base_link [m]: ahead of the vehicle centre..."""
-    mount_y: float = 0.0
+    mount_y: float = _CAMERA.mount_y
     """...to the left..."""
-    mount_z: float = 1.5
+    mount_z: float = _CAMERA.mount_z
     """...and above the ground."""
-    pitch_deg: float = 6.0
+    pitch_deg: float = _CAMERA.pitch_deg
     """Downward pitch [deg]."""
     heading_lag_m: float = 2.5
     """Distance [m] over which the heading closes 1 - 1/e of its gap to the path's direction: the

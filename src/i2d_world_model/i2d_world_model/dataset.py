@@ -44,6 +44,7 @@ import torch
 from torch.utils.data import Dataset
 
 from i2d_common.geometry import quaternion_to_yaw
+from i2d_control.path_tracking import transform_path
 
 log = logging.getLogger(__name__)
 
@@ -323,10 +324,7 @@ class BagClipDataset(Dataset):
 
 def driven_waypoints(poses: np.ndarray) -> np.ndarray:
     """(H + 1, 3) poses (x, y, yaw) of steps t .. t+H -> (H, 2) float32 positions of t+1 .. t+H in t's base_link."""
-    x0, y0, yaw0 = poses[0]
-    d = poses[1:, :2] - (x0, y0)
-    c, s = np.cos(yaw0), np.sin(yaw0)
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1).astype(np.float32)
+    return transform_path(poses[1:, :2], (0.0, 0.0, 0.0), poses[0]).astype(np.float32)  # odom frame -> base_link at t
 
 
 def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int, need_poses: bool = False) -> np.ndarray:

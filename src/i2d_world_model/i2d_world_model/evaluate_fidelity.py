@@ -202,21 +202,29 @@ def _imagine(model, ctx: np.ndarray, traj: np.ndarray, seed: int, batch: int) ->
     return np.concatenate(fr), np.concatenate(rw)
 
 
+def _per_step(pred: np.ndarray, future: np.ndarray) -> dict[str, np.ndarray]:
+    """(N, H, h, w, 3) predicted and recorded futures -> {'psnr', 'ssim'}: (N, H) each."""
+    n, hz = future.shape[:2]
+    return {name: np.array([[fn(pred[i, k], future[i, k]) for k in range(hz)] for i in range(n)])
+            for name, fn in (('psnr', psnr), ('ssim', ssim))}
+
+
+def _probe(predict, n: int, cfg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Controllability: predict((N, H, 2) trajectories) -> (N, H, h, w, 3) futures, for the left and
+    the right probe trajectory; returns (left futures, right futures, probe_shifts)."""
+    left, right = side_trajectories(cfg.horizon)
+    fl, fr = predict(np.repeat(left[None], n, 0)), predict(np.repeat(right[None], n, 0))
+    return fl, fr, probe_shifts(fl, fr, cfg)
+
+
 def evaluate_model(model, data: dict[str, np.ndarray], seed: int = 0, batch: int = 4) -> dict:
     """Per-step fidelity and controllability of one model; also returns the imagined frames."""
     cfg = model.config
-    n_ctx, hz = cfg.context_frames, cfg.horizon
+    n_ctx = cfg.context_frames
     ctx, future = data['frames'][:, :n_ctx], data['frames'][:, n_ctx:]
     frames, rewards = _imagine(model, ctx, data['trajectory'], seed, batch)
-    n = len(ctx)
-    psnrs = np.array([[psnr(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)])
-    ssims = np.array([[ssim(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)])
-    rerr = np.abs(rewards - data['rewards'])
-    left, right = side_trajectories(hz)
-    fl, _ = _imagine(model, ctx, np.repeat(left[None], n, 0), seed, batch)
-    fr, _ = _imagine(model, ctx, np.repeat(right[None], n, 0), seed, batch)
-    shifts = probe_shifts(fl, fr, cfg)
-    return {'psnr': psnrs, 'ssim': ssims, 'reward_err': rerr, 'shift': shifts,
+    fl, fr, shifts = _probe(lambda traj: _imagine(model, ctx, traj, seed, batch)[0], len(ctx), cfg)
+    return {**_per_step(frames, future), 'reward_err': np.abs(rewards - data['rewards']), 'shift': shifts,
             'frames': frames, 'left': fl, 'right': fr}
 
 
@@ -225,36 +233,31 @@ def evaluate_copy_last(data: dict[str, np.ndarray], n_ctx: int) -> dict:
 
     A world model is useful only where it beats this; reward error and controllability do not
     apply (NaN / 0 shift)."""
-    ctx_last, future = data['frames'][:, n_ctx - 1], data['frames'][:, n_ctx:]
+    future = data['frames'][:, n_ctx:]
     n, hz = future.shape[:2]
-    psnrs = np.array([[psnr(ctx_last[i], future[i, k]) for k in range(hz)] for i in range(n)])
-    ssims = np.array([[ssim(ctx_last[i], future[i, k]) for k in range(hz)] for i in range(n)])
-    return {'psnr': psnrs, 'ssim': ssims, 'reward_err': np.full((n, hz), np.nan), 'shift': np.zeros((n, hz))}
+    pred = np.broadcast_to(data['frames'][:, n_ctx - 1:n_ctx], future.shape)
+    return {**_per_step(pred, future), 'reward_err': np.full((n, hz), np.nan), 'shift': np.zeros((n, hz))}
 
 
 def evaluate_plan_warp(data: dict[str, np.ndarray], cfg) -> dict:
     """The geometric reference: future frame k = the current frame warped to the trajectory's pose k
     (plan_warp.PlanWarp with cfg.warp; the current frame where the warp has no source). No reward."""
     from .plan_warp import PlanWarp
+    from .world_model import frames_to_float, frames_to_uint8
 
     n_ctx = cfg.context_frames
     warp = PlanWarp(cfg.warp, cfg.image_height, cfg.image_width)
+    cur = frames_to_float(torch.from_numpy(np.ascontiguousarray(data['frames'][:, n_ctx - 1].transpose(0, 3, 1, 2))))
 
     def predict(traj: np.ndarray) -> np.ndarray:
-        cur = torch.from_numpy(np.ascontiguousarray(data['frames'][:, n_ctx - 1].transpose(0, 3, 1, 2)))
-        x = warp.predict(cur.float() / 127.5 - 1.0, torch.from_numpy(np.ascontiguousarray(traj, np.float32)))
-        return ((x.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2).numpy()
+        x = warp.predict(cur, torch.from_numpy(np.ascontiguousarray(traj, np.float32)))
+        return frames_to_uint8(x).permute(0, 1, 3, 4, 2).numpy()
 
     future = data['frames'][:, n_ctx:]
     n, hz = future.shape[:2]
     frames = predict(data['trajectory'])
-    left, right = side_trajectories(hz)
-    fl, fr = predict(np.repeat(left[None], n, 0)), predict(np.repeat(right[None], n, 0))
-    return {'psnr': np.array([[psnr(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)]),
-            'ssim': np.array([[ssim(frames[i, k], future[i, k]) for k in range(hz)] for i in range(n)]),
-            'reward_err': np.full((n, hz), np.nan),
-            'shift': probe_shifts(fl, fr, cfg),
-            'frames': frames}
+    _fl, _fr, shifts = _probe(predict, n, cfg)
+    return {**_per_step(frames, future), 'reward_err': np.full((n, hz), np.nan), 'shift': shifts, 'frames': frames}
 
 
 def plot_fidelity(fid: list[dict], ctl: list[dict], path: Path) -> None:
@@ -375,12 +378,14 @@ def main(argv=None) -> int:
     from .autoregressive import AutoregressiveWorldModel
     from .world_model import DiffDreamer
 
+    def set_edm(model, **changes) -> None:  # sampler settings are runtime keys: the weights do not change
+        model.config = dataclasses.replace(model.config, edm=dataclasses.replace(model.config.edm, **changes))
+
     models = []
     if args.checkpoint:
         dd = DiffDreamer.load(args.checkpoint).eval()
         if args.guidance is not None:
-            dd.config = dataclasses.replace(dd.config, edm=dataclasses.replace(dd.config.edm,
-                                                                              guidance_scale=float(args.guidance)))
+            set_edm(dd, guidance_scale=float(args.guidance))
         models.append(('diffdreamer', dd))
     if args.baseline:
         models.append(('autoregressive', AutoregressiveWorldModel.load(args.baseline).eval()))
@@ -390,7 +395,7 @@ def main(argv=None) -> int:
         if args.steps < 1:
             ap.error('--steps must be >= 1')
         for _name, m in models:
-            m.config = dataclasses.replace(m.config, edm=dataclasses.replace(m.config.edm, n_sampling_steps=args.steps))
+            set_edm(m, n_sampling_steps=args.steps)
     cfg = models[0][1].config
     for name, m in models[1:]:
         mc = m.config

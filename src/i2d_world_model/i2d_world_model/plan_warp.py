@@ -134,9 +134,13 @@ class PlanWarp(nn.Module):
             mask = valid.unsqueeze(2).float()
             return torch.cat([warped * mask, mask], dim=2).to(current.dtype)
 
+    def poses(self, trajectory: torch.Tensor) -> torch.Tensor:
+        """(B, H, 2) waypoints -> (B, H, 3) ego poses, with this warp's heading lag (poses_from_waypoints)."""
+        return poses_from_waypoints(trajectory.float(), self.heading_lag_m)
+
     def forward(self, current: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
         """current (B, C, h, w), trajectory (B, H, 2) -> guide (B, H, C + 1, h, w) for the H future frames."""
-        return self.warp(current, poses_from_waypoints(trajectory.float(), self.heading_lag_m))
+        return self.warp(current, self.poses(trajectory))
 
     def predict(self, current: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
         """The warp as a predictor of its own: (B, H, C, h, w), the current frame where the warp has no source."""

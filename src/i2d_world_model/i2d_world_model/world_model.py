@@ -59,7 +59,7 @@ from .config import WorldModelConfig, default
 from .edm import Denoiser, sample, sample_training_sigma
 from .fourier import TrajectoryEmbedding
 from .losses import world_model_loss
-from .plan_warp import GUIDE_CHANNELS, PlanWarp, poses_from_waypoints
+from .plan_warp import GUIDE_CHANNELS, PlanWarp
 from .reward_head import RewardHead, StateEncoder
 from .video_unet import VideoUNet
 
@@ -128,10 +128,6 @@ class WorldModelBase(nn.Module):
         now = torch.cat([current, torch.ones_like(current[:, :1])], dim=1).unsqueeze(1)  # (B, 1, 4, h, w)
         past = future.new_zeros(current.shape[0], self.config.past_frames, *future.shape[2:])
         return torch.cat([past, now, future], dim=1)
-
-    def poses(self, trajectory: torch.Tensor) -> torch.Tensor:
-        """(B, H, 3) ego poses along the trajectory (plan_warp.poses_from_waypoints with the config's lag)."""
-        return poses_from_waypoints(trajectory, self.config.warp.heading_lag_m)
 
     @property
     def device(self) -> torch.device:
@@ -231,7 +227,7 @@ class DiffDreamer(WorldModelBase):
         """The clip's plan-warp channels for `trajectory` (guide_from_poses), None without plan_warp."""
         if self.warp is None:
             return None
-        return self.guide_from_poses(current, self.poses(trajectory), keep)
+        return self.guide_from_poses(current, self.warp.poses(trajectory), keep)
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """L_M on a training batch.
