@@ -210,3 +210,15 @@ def test_record_dataset_passes_planner_options_to_drive(tmp_path):
                         ('--record', str(tmp_path / 'b'))):
         assert cmd[cmd.index(flag) + 1] == value
     assert '--random-init' in cmd and cmd[cmd.index('--eta') + 1] == '1.0'
+
+
+def test_study_plan_warp_runs_on_a_recorded_bag(recorded, capsys):
+    from i2d_world_model import study_plan_warp
+
+    assert study_plan_warp.main(['--bags', str(recorded.parent), '--every', '3', '--max-clips', '6']) == 0
+    out = capsys.readouterr().out
+    for section in ('1. |plan y - driven y|', '2. |heading', '3. the warp alone', '4. the probe'):
+        assert section in out
+    warp = next(line for line in out.splitlines() if line.startswith('driven, lag rule'))
+    copy = next(line for line in out.splitlines() if line.startswith('nothing (= copy_last)'))
+    assert float(warp.split()[-9]) > float(copy.split()[-9])  # k = 1: the warp beats the still frame

@@ -108,15 +108,16 @@ def latent_probe(repeats: int = 10) -> dict:
             'params_ae': sum(p.numel() for p in ae.parameters()), 'imagine_b1_ms': (mn * 1e3, md * 1e3)}
 
 
-def plan_warp_cost(repeats: int = 20, batch: int = 1) -> dict:
+def plan_warp_cost(repeats: int = 20, batch: int = 1, bf16: bool = False) -> dict:
     """Imagine latency of the default DiffDreamer without and with the plan-warp guide, the two
-    calls alternating (so both see the same machine load), and the guide's own cost."""
+    calls alternating (so both see the same machine load), and the guide's own cost; bf16: under
+    CPU bf16 autocast, as the node's precision 'bf16'."""
     plain, warped = DiffDreamer(C.default()).eval(), DiffDreamer(C.default().replace(plan_warp=True)).eval()
     ctx, traj = _inputs(plain.config, batch)
     traj[..., 1] = torch.linspace(0, 1.5, plain.config.horizon)
     cur = ctx[:, -1].float() / 127.5 - 1
     ts = {'without': [], 'with': [], 'guide': []}
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast('cpu', dtype=torch.bfloat16, enabled=bf16):
         for i in range(repeats + 1):
             for name, model in (('without', plain), ('with', warped)):
                 t = time.perf_counter()
@@ -145,12 +146,13 @@ def main(argv=None) -> None:
     ap.add_argument('--plan-warp', action='store_true', help='bench the preset with config.plan_warp on')
     ap.add_argument('--plan-warp-cost', action='store_true',
                     help='imagine (batch 1, default preset) with and without the plan-warp guide, alternating')
+    ap.add_argument('--bf16', action='store_true', help='--plan-warp-cost under bf16 autocast (the node on this CPU)')
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.latent_probe:
         res = latent_probe(args.repeats)
     elif args.plan_warp_cost:
-        res = plan_warp_cost(args.repeats)
+        res = plan_warp_cost(args.repeats, bf16=args.bf16)
     else:
         cls = DiffDreamer if args.model == 'diffdreamer' else AutoregressiveWorldModel
         cfg = C.PRESETS[args.preset]()

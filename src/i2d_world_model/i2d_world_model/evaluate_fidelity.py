@@ -30,7 +30,7 @@ the right = correct. Reported per step: mean shift and the fraction of clips wit
 sign (and with the wrong one; shift 0 counts as neither). Why this probe: with the extreme bin
 (+-0.45 m per metre) and the lower image half, which an earlier version used, left and right
 futures drift apart by more than the search range and the periodic lane markings alias, so even
-the exact geometric warp scored 42-62 % correct from k = 4 on; with this one it scores 100 % at
+the exact geometric warp scored 46-66 % correct from k = 4 on (study_plan_warp.py); with this one it scores 100 % at
 every step (data/heldout_explore, 24 clips).
 No feature-space distance is computed (FID/FVD need hub weights; NOTES.md section 6).
 

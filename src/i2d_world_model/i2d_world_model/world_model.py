@@ -29,10 +29,10 @@ repeats, cross-checked as process CPU time / 2; medians under load ran 1.1x to 1
 - the autoregressive baseline (autoregressive.py) at the default preset: 0.67-0.76 s per imagine.
 - the default preset imagines with 2 Euler steps since 2026-12-14 (the figures above are for 3;
   a node request 174 ms p50 at 2 steps against 242-251 ms at 3, docs/benchmarks/world_model.md).
-- the plan-warp guide (on in the default preset since 2026-12-14): 1.9-2.4 ms per imagine at batch
-  1, and the imagine 1.04x the time of the same network without it (medians of 20 alternating
-  calls, one thread beside a training job: `python -m i2d_world_model.bench --plan-warp-cost
-  --threads 1`; 270 / 281 ms).
+- the plan-warp guide (on in the default preset since 2026-12-14): 2.1-2.6 ms per imagine at batch
+  1, and the imagine 1.01x (bf16) / 0.99x (fp32) the time of the same network without it (medians
+  of alternating calls, one thread, idle: `python -m i2d_world_model.bench --plan-warp-cost
+  [--bf16] --threads 1`; 125.7 / 127.3 ms bf16, 2 steps).
 Pixel space is within budget, and the ~25 % the latent variant saves does not pay for its costs:
 a second model to train first, its reconstruction error as a ceiling on fidelity
 (at 64x64 a distant car is a few pixels, what f = 4 blurs first), and Vista's high-pass structure
