@@ -142,3 +142,30 @@ def test_driving_state_labels_read_the_ground_truth():
         assert lab[j] == (1.0 if exists else 0.0)   # nothing ahead in the adjacent lanes
     # across the road: the centre of lane i of n is at (i + 0.5) / n
     assert lab[7] == pytest.approx((st.lane_index + 0.5 - st.lane_offset / st.lane_width) / st.lane_count, abs=1e-6)
+
+
+def test_training_and_evaluation_starts_are_disjoint_seed_spaces():
+    from i2d_policy.policy_env import check_training_episodes
+    train = {episode_schedule(s, r, i, j, 3, 'train')[1] for s in range(3) for r in (0, 1) for i in range(4) for j in range(8)}
+    evals = {episode_schedule(s, r, i, j, 3, 'eval')[1] for s in range(3) for r in (0, 1) for i in range(4) for j in range(8)}
+    assert all(x % 2 == 0 for x in train) and all(x % 2 == 1 for x in evals) and not train & evals
+    assert episode_schedule(5, 0, 0, 0, 1) == episode_schedule(5, 0, 0, 0, 1, 'train')
+    with pytest.raises(ValueError, match='split'):
+        episode_schedule(5, 0, 0, 0, 1, 'test')
+    env = SimPolicyEnv(1, config=SimEnvConfig.with_camera(32, 32, scenarios=('test_traffic',)), context_length=0,
+                       split='eval')
+    env.reset(3)
+    assert env._subs[0].episode_seed % 2 == 1
+    state = env.get_state()
+    env.close()
+    train_env = SimPolicyEnv(1, config=SimEnvConfig.with_camera(32, 32, scenarios=('test_traffic',)), context_length=0)
+    with pytest.raises(ValueError, match='split'):
+        train_env.set_state(state)   # an evaluation position cannot be resumed as training
+    train_env.close()
+
+    class Ep:
+        def __init__(self, seed):
+            self.seed = seed
+    check_training_episodes([Ep(2), Ep(10)])
+    with pytest.raises(ValueError, match='evaluation starts'):
+        check_training_episodes([Ep(2), Ep(7)])

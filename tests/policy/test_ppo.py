@@ -159,3 +159,43 @@ def test_bandit_policy_moves_towards_the_best_trajectory():
     # measured: about -1.39 -> -0.5 (the bins hit the pattern ~5% -> ~25% of the time)
     assert final > initial + 0.5, rewards
     assert sum(hits[-3:]) / 3 > sum(hits[:2]) / 2 + 0.1, hits
+
+
+def test_env_step_minibatches_see_every_denoising_step_once_per_epoch_and_train_the_encoder():
+    """minibatch_by='env_step': whole env steps (all K' pairs), the encoder once per env step; the
+    first minibatch still has ratio 1, the encoder moves, and the minibatch count is env steps / M."""
+    actor = DiffusionPolicyActor(tiny_dpa_config(n_steps=3)).eval()
+    frames = torch.randint(0, 256, (6, 3, 3, 32, 32), dtype=torch.uint8)
+    out = actor.predict_action(frames=frames, seed=0, eta=1.0, return_chain=True)
+    batch = RolloutBatch(states=out['state'][None], chains=out['chain'][None], log_probs=out['log_probs'][None],
+                         rewards=torch.randn(1, 6), dones=torch.ones(1, 6), next_values=torch.zeros(1, 6),
+                         frames=frames[None], eta=1.0)
+    calls = []
+    hook = actor.encoder.register_forward_hook(lambda m, i, o: calls.append(o.shape[0]))
+    cfg = PPOConfig(n_epochs=2, minibatch_size=6, train_encoder=True, minibatch_by='env_step')  # 2 env steps x 3
+    before = actor.encoder.backbone.parameters().__next__().clone()
+    logs = ppo_update(actor, actor.sampler, batch, cfg, make_optimizers(actor, cfg))
+    hook.remove()
+    assert logs['first_ratio_max_dev'] < 1e-4 and logs['n_minibatches'] == 2 * 3
+    # 6 minibatch passes of 2 env steps each (not 2 x 3 pairs), then one pass for the explained variance
+    assert calls[:6] == [2] * 6 and sum(calls[6:]) == 6
+    assert not torch.equal(before, next(actor.encoder.backbone.parameters()))
+    with pytest.raises(ValueError, match='minibatch_by'):
+        PPOConfig(minibatch_by='episode')
+
+
+def test_conv_backbone_encoder_shapes_and_sizes():
+    from i2d_policy.conv_backbone import ConvBackbone, ConvBackboneConfig
+    from i2d_policy.state_encoder import StateEncoder
+
+    from .conftest import tiny_encoder_config
+    for size in ((32, 32), (64, 64), (48, 64)):
+        net = ConvBackbone(ConvBackboneConfig(channels=(8, 16, 16), features=24), size)
+        assert net(torch.zeros(3, 3, *size)).shape == (3, 24) and net.out_dim == 24
+    enc = StateEncoder(tiny_encoder_config(backbone_type='conv', conv=ConvBackboneConfig((8, 16, 16), 24)))
+    s = enc(torch.randint(0, 256, (2, 3, 3, 32, 32), dtype=torch.uint8))
+    assert s.shape == (2, 32) and torch.isfinite(s).all()
+    with pytest.raises(ValueError, match='backbone_type'):
+        tiny_encoder_config(backbone_type='resnet')
+    with pytest.raises(ValueError):
+        ConvBackboneConfig(channels=(8, 16))

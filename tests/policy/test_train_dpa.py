@@ -155,3 +155,24 @@ def test_torchrun_two_ranks_keep_identical_parameters(tmp_path):
     assert len(log) == 2 and int(log[-1]['env_steps']) == 2 * 2 * 2 * 4   # iterations x ranks x envs x steps
     assert len(torch.load(out / CKPT_NAME, weights_only=True)['extra']['ranks']) == 2
     assert digest(out) == ranks['digests'][0]
+
+
+def test_e2e_preset_trains_the_conv_encoder_and_keeps_actors_at_budgets(tmp_path):
+    """The end-to-end preset (conv backbone trained by PPO, env-step minibatches), shrunk: the
+    encoder's weights move, and an actor is kept at every budget crossed."""
+    out = tmp_path / 'e2e'
+    cfg, _ = resolve_config(['--preset', 'e2e', '--run.out_dir', str(out), '--run.iterations', '2',
+                             '--run.rollout_steps', '4', '--run.n_envs', '2', '--run.actor_every_steps', '8',
+                             '--actor.encoder.image_size', '32', '32', '--env.sim.camera.width', '32',
+                             '--env.sim.camera.height', '32', '--env.scenarios', 'test_traffic',
+                             '--ppo.n_epochs', '1', '--actor.diffusion.n_steps', '3',
+                             '--actor.encoder.conv.channels', '8', '16', '16', '--actor.encoder.conv.features', '32'])
+    assert cfg.actor.encoder.backbone_type == 'conv' and cfg.encoder.freeze == 'none' and cfg.ppo.train_encoder
+    torch.manual_seed(cfg.run.seed)
+    start = DiffusionPolicyActor(cfg.actor).encoder.backbone.convs[0].weight.clone()
+    train(cfg)
+    actor = DiffusionPolicyActor.from_checkpoint(out / CKPT_NAME)
+    assert not torch.equal(start, actor.encoder.backbone.convs[0].weight)
+    kept = sorted(p.name for p in (out / 'actors').iterdir())
+    assert kept == ['actor_0000008.pt', 'actor_0000016.pt']
+    assert DiffusionPolicyActor.from_checkpoint(out / 'actors' / kept[0]).cfg == actor.cfg

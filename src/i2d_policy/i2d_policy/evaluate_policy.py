@@ -44,8 +44,11 @@ PlanFn = Callable[[torch.Tensor, SimPolicyEnv], np.ndarray]
 
 def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int = 12345, n_envs: int = 8,
                  context_length: int = 0, action_space: ActionSpace = DEFAULT_ACTION_SPACE,
-                 on_reset: Callable[[int], None] | None = None) -> list[EpisodeResult]:
+                 on_reset: Callable[[int], None] | None = None, split: str = 'eval') -> list[EpisodeResult]:
     """Play ``episodes`` episodes with ``plan`` -> their results, in sub-env order.
+
+    The starts come from the evaluation seed space (``split='eval'``, odd episode seeds) unless
+    told otherwise: no trainer ever drives them (:data:`i2d_policy.policy_env.SPLITS`).
 
     The starts are fixed by ``seed``: sub-env i plays episodes 0, 1, ... of its schedule until the
     episodes are shared out (i gets ``episodes // n_envs``, the first ``episodes % n_envs`` one
@@ -55,7 +58,8 @@ def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int =
     n_envs = max(1, min(n_envs, episodes))
     quota = [episodes // n_envs + (1 if i < episodes % n_envs else 0) for i in range(n_envs)]
     results: list[list[EpisodeResult]] = [[] for _ in range(n_envs)]
-    env = SimPolicyEnv(n_envs, config=env_cfg, context_length=context_length, action_space=action_space, rank=0)
+    env = SimPolicyEnv(n_envs, config=env_cfg, context_length=context_length, action_space=action_space, rank=0,
+                       split=split)
     try:
         obs = env.reset(seed)
         if on_reset is not None:

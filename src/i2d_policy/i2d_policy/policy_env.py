@@ -58,7 +58,7 @@ from i2d_sim_bridge.scenarios import get_scenario
 from .actions import DEFAULT_ACTION_SPACE, ActionSpace
 from .rule_planner import RulePlanner
 
-__all__ = ['PolicyEnv', 'SimEnvConfig', 'SimPolicyEnv', 'episode_schedule', 'driving_state_labels',
+__all__ = ['PolicyEnv', 'SimEnvConfig', 'SimPolicyEnv', 'episode_schedule', 'SPLITS', 'check_split', 'check_training_episodes', 'driving_state_labels',
            'DRIVING_STATE_LABELS']
 
 DRIVING_STATE_LABELS = ('lane_offset', 'heading_error', 'room_left', 'room_ego', 'room_right',
@@ -144,16 +144,38 @@ class SimEnvConfig:
         return cls(sim=EnvConfig(camera=CameraConfig(width=width, height=height)), **kw)
 
 
+SPLITS = ('train', 'eval')
+"""The two disjoint seed spaces of episode starts: training episodes get even episode seeds,
+evaluation episodes odd ones, so no training run can ever drive an evaluation start."""
+
+
+def check_split(split: str) -> str:
+    if split not in SPLITS:
+        raise ValueError(f'split must be one of {SPLITS}, got {split!r}')
+    return split
+
+
+def check_training_episodes(episodes: Sequence[Any]) -> None:
+    """Raise ValueError if any of ``episodes`` (EpisodeResults, or anything with ``.seed``) started
+    from the evaluation seed space: trainers call it on every episode they learn from."""
+    bad = [int(e.seed) for e in episodes if int(e.seed) % 2 == 1]
+    if bad:
+        raise ValueError(f'refusing to train on evaluation starts (odd episode seeds {bad[:5]}): '
+                         "training environments must use split='train'")
+
+
 def episode_schedule(seed: int, rank: int, env_index: int, episode: int,
-                     n_scenarios: int) -> tuple[int, int]:
+                     n_scenarios: int, split: str = 'train') -> tuple[int, int]:
     """(scenario index, episode seed) of sub-env ``env_index``'s ``episode``-th episode.
 
     A pure function of its arguments (numpy SeedSequence hashing), so any episode can be
-    reproduced, and different seeds, ranks and sub-envs get unrelated episodes.
+    reproduced, and different seeds, ranks and sub-envs get unrelated episodes. The episode seed's
+    parity is the split (:data:`SPLITS`): even for 'train', odd for 'eval', disjoint by construction.
     """
+    check_split(split)
     ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(rank), int(env_index), int(episode)])
     words = ss.generate_state(2)
-    return int(words[0] % n_scenarios), int(words[1] & 0x7FFFFFFF)
+    return int(words[0] % n_scenarios), int(words[1] & 0x7FFFFFFE) | (1 if split == 'eval' else 0)
 
 
 class _SubEnv:
@@ -180,11 +202,15 @@ class SimPolicyEnv:
         context_length: P; observations hold P+1 frames.
         action_space: must match the policy's.
         rank: offsets the episode schedule (data-parallel ranks collect different episodes).
+        split: 'train' (even episode seeds) or 'eval' (odd): the seed space of the starts
+            (:data:`SPLITS`); trainers use 'train' and refuse anything else.
     """
 
     def __init__(self, n_envs: int, scenarios: Sequence[str] | str | None = None,
                  config: SimEnvConfig | None = None, context_length: int = 5,
-                 action_space: ActionSpace = DEFAULT_ACTION_SPACE, rank: int = 0) -> None:
+                 action_space: ActionSpace = DEFAULT_ACTION_SPACE, rank: int = 0,
+                 split: str = 'train') -> None:
+        self.split = check_split(split)
         if n_envs < 1:
             raise ValueError(f'n_envs must be >= 1, got {n_envs}')
         if context_length < 0:
@@ -209,7 +235,7 @@ class SimPolicyEnv:
     # ------------------------------------------------------------------ episodes
     def _start_episode(self, i: int, episode: int) -> np.ndarray:
         sub = self._subs[i]
-        k, ep_seed = episode_schedule(self._seed, self.rank, i, episode, len(self.config.scenarios))
+        k, ep_seed = episode_schedule(self._seed, self.rank, i, episode, len(self.config.scenarios), self.split)
         sub.episode, sub.scenario, sub.episode_seed = episode, self.config.scenarios[k], ep_seed
         frame, status = sub.env.reset(sub.scenario, seed=ep_seed)
         sub.follower.reset()
@@ -323,7 +349,7 @@ class SimPolicyEnv:
     def get_state(self) -> dict[str, Any]:
         """The sub-envs' positions as plain data: the schedule seed and, per sub-env, its episode
         index and the plans executed so far in it (ints only; torch.load(weights_only=True) safe)."""
-        return {'seed': self._seed, 'rank': self.rank, 'n_envs': self.n_envs,
+        return {'seed': self._seed, 'rank': self.rank, 'n_envs': self.n_envs, 'split': self.split,
                 'episodes': [s.episode for s in self._subs],
                 'plans': [[list(p) for p in s.plans] for s in self._subs]}
 
@@ -333,6 +359,8 @@ class SimPolicyEnv:
         if int(state['n_envs']) != self.n_envs or int(state['rank']) != self.rank:
             raise ValueError(f"env state is for n_envs={state['n_envs']}, rank={state['rank']}; this env "
                              f'has n_envs={self.n_envs}, rank={self.rank}')
+        if state.get('split', 'train') != self.split:
+            raise ValueError(f"env state is for split {state.get('split', 'train')!r}, this env is {self.split!r}")
         self._seed = int(state['seed'])
         for i, (episode, plans) in enumerate(zip(state['episodes'], state['plans'])):
             self._start_episode(i, int(episode))

@@ -56,6 +56,10 @@ class PPOConfig:
     """Passes over the batch per update."""
     minibatch_size: int = 256
     """(env step, denoising step) pairs per gradient step."""
+    minibatch_by: str = 'pair'
+    """'pair': minibatches of (env step, denoising step) pairs drawn independently (DPPO); 'env_step':
+    whole env steps with all their K' denoising steps (minibatch_size // K' env steps per gradient
+    step), so a trained encoder runs once per env step, not once per pair."""
     clip_ratio: float = 0.01
     """PPO clip epsilon (with the exponential schedule: its value at the last denoising step)."""
     clip_schedule: str = 'constant'
@@ -94,6 +98,8 @@ class PPOConfig:
             raise ValueError(f"advantage must be 'td0' or 'gae', got {self.advantage!r}")
         if self.value_target not in ('rollout', 'current', 'return'):
             raise ValueError(f"value_target must be 'rollout', 'current' or 'return', got {self.value_target!r}")
+        if self.minibatch_by not in ('pair', 'env_step'):
+            raise ValueError(f"minibatch_by must be 'pair' or 'env_step', got {self.minibatch_by!r}")
         if self.minibatch_size < 1 or self.n_epochs < 1:
             raise ValueError('minibatch_size and n_epochs must be >= 1')
 
@@ -300,19 +306,30 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
     ret_flat = ret.reshape(n)
 
     n_pairs = n * k_ft
-    mb = min(cfg.minibatch_size, n_pairs)
+    by_env = cfg.minibatch_by == 'env_step'
+    n_items = n if by_env else n_pairs
+    mb = min(max(1, cfg.minibatch_size // k_ft) if by_env else cfg.minibatch_size, n_items)
+    steps_j = torch.arange(k_ft, device=device)
     sums: dict[str, float] = {}
     counts = 0
     first: dict[str, float] = {}
     epochs_run = 0
     for epoch in range(cfg.n_epochs):
-        perm = torch.randperm(n_pairs, generator=generator).to(device)
+        perm = torch.randperm(n_items, generator=generator).to(device)
         epoch_kl, epoch_count = 0.0, 0
-        for start in range(0, n_pairs, mb):
+        for start in range(0, n_items, mb):
             idx = perm[start:start + mb]
-            env_i, j = idx // k_ft, idx % k_ft
+            if by_env:   # every denoising step of each env step; s_t computed once per env step
+                v_i = idx
+                env_i, j = idx.repeat_interleave(k_ft), steps_j.repeat(len(idx))
+                cond_v = actor.encoder(frames[v_i]) if cfg.train_encoder else states[v_i]
+                cond = cond_v.repeat_interleave(k_ft, 0)
+            else:
+                env_i, j = idx // k_ft, idx % k_ft
+                v_i = env_i
+                cond = actor.encoder(frames[env_i]) if cfg.train_encoder else states[env_i]
+                cond_v = cond
             x_k, x_next = chains[env_i, j], chains[env_i, j + 1]  # (M, H, nb)
-            cond = actor.encoder(frames[env_i]) if cfg.train_encoder else states[env_i]
             new_lp = sampler.log_prob(actor.unet, x_k, x_next, first_step + j, cond, eta)  # (M,)
             logratio = new_lp - old_lp[env_i, j]
             ratio = logratio.exp()
@@ -320,14 +337,14 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
             eps = clips[j]
             pg_loss = torch.max(-a * ratio, -a * torch.clamp(ratio, 1 - eps, 1 + eps)).mean()
 
-            v = actor.value(cond if cfg.train_encoder else states[env_i])
+            v = actor.value(cond_v)
             if cfg.value_target == 'current':
                 with torch.no_grad():
-                    target = rewards_flat[env_i] + cfg.gamma * notdone_flat[env_i] * actor.value(next_states[env_i])
+                    target = rewards_flat[v_i] + cfg.gamma * notdone_flat[v_i] * actor.value(next_states[v_i])
             elif cfg.value_target == 'return':
-                target = ret_flat[env_i]
+                target = ret_flat[v_i]
             else:
-                target = td_target_rollout[env_i]
+                target = td_target_rollout[v_i]
             v_loss = 0.5 * (target - v).pow(2).mean()
 
             loss = pg_loss + cfg.value_coef * v_loss
@@ -374,7 +391,10 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
     logs = {key: value / max(1, counts) for key, value in sums.items()}
     logs.update(first)
     with torch.no_grad():
-        values_after = actor.value(states).reshape(n)
+        if cfg.train_encoder:   # the states the value head now sees come from the updated encoder
+            values_after = torch.cat([actor.value(actor.encoder(chunk)) for chunk in frames.split(256)]).reshape(n)
+        else:
+            values_after = actor.value(states).reshape(n)
     logs.update({
         'n_minibatches': float(counts), 'epochs': float(epochs_run),
         'advantage_mean_raw': float((ret - values).mean()), 'return_mean': float(ret.mean()),

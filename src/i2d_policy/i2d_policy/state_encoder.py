@@ -13,7 +13,9 @@ encoder normalises pixels itself. The backbone part is exposed on its own
 the tokens of the context: :class:`FrameContext` does exactly that for the policy node.
 
 The paper uses a pretrained encoder; nothing can be downloaded here (NOTES.md section 5), so the
-weights come from :mod:`i2d_policy.encoder_pretraining`.
+weights come from :mod:`i2d_policy.encoder_pretraining`, or the encoder is trained end to end by
+PPO with the small convolutional backbone (``backbone_type='conv'``, :mod:`i2d_policy.conv_backbone`)
+in place of the EfficientNet (docs/dpa_training.md: which learns faster, measured).
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .conv_backbone import ConvBackbone, ConvBackboneConfig
 from .efficientnet import EfficientNet, EfficientNetConfig
 
 #: Per-channel pixel statistics used for normalisation (the usual ImageNet values; any fixed
@@ -35,6 +38,7 @@ PIXEL_STD = (0.229, 0.224, 0.225)
 
 #: Names accepted by :meth:`StateEncoder.parts` (and by ``encoder_pretraining.freeze``).
 ENCODER_PARTS = ('backbone', 'backbone+transformer', 'all')
+BACKBONE_TYPES = ('efficientnet', 'conv')
 
 
 @dataclass
@@ -65,6 +69,11 @@ class StateEncoderConfig:
     """Causal self-attention mask (decoder-only transformer): token i attends to frames <= i."""
     backbone: EfficientNetConfig = field(default_factory=EfficientNetConfig)
     """The per-frame EfficientNet (width/depth multipliers 1.0 = B0)."""
+    backbone_type: str = 'efficientnet'
+    """Per-frame network: 'efficientnet' (the paper's; configured by ``backbone``) or 'conv' (the small
+    Nature-DQN convolutions of :mod:`i2d_policy.conv_backbone`, cheap to train end to end by PPO)."""
+    conv: ConvBackboneConfig = field(default_factory=ConvBackboneConfig)
+    """The 'conv' backbone's widths (ignored for 'efficientnet')."""
 
     @property
     def n_frames(self) -> int:
@@ -74,6 +83,10 @@ class StateEncoderConfig:
     def __post_init__(self) -> None:
         if isinstance(self.backbone, dict):
             self.backbone = EfficientNetConfig(**self.backbone)
+        if isinstance(self.conv, dict):
+            self.conv = ConvBackboneConfig(**self.conv)
+        if self.backbone_type not in BACKBONE_TYPES:
+            raise ValueError(f'backbone_type must be one of {BACKBONE_TYPES}, got {self.backbone_type!r}')
         self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
         self.mlp_hidden = tuple(int(v) for v in self.mlp_hidden)
         if len(self.image_size) != 2 or min(self.image_size) < 32:
@@ -107,7 +120,10 @@ class StateEncoder(nn.Module):
         self.register_buffer('pixel_mean', torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer('pixel_std', torch.tensor(PIXEL_STD).view(1, 3, 1, 1), persistent=False)
 
-        self.backbone = EfficientNet(cfg.backbone)
+        if cfg.backbone_type == 'conv':
+            self.backbone: nn.Module = ConvBackbone(cfg.conv, cfg.image_size)
+        else:
+            self.backbone = EfficientNet(cfg.backbone)
         self.to_token = nn.Linear(self.backbone.out_dim, cfg.d_model)
         if cfg.positional_encoding == 'learned':
             self.pos_emb = nn.Parameter(torch.zeros(1, n, cfg.d_model))

@@ -76,8 +76,9 @@ from .efficientnet import EfficientNetConfig
 from .evaluate_policy import dpa_plan, run_episodes
 from .encoder_pretraining import (ContrastivePretrainConfig, StateLabelHead, TemporalContrastiveHead, freeze,
                                   linear_probe_r2, pretrain_step, trainable_parameters)
-from .policy_env import DRIVING_STATE_LABELS, PolicyEnv, SimEnvConfig, SimPolicyEnv
+from .policy_env import check_training_episodes, DRIVING_STATE_LABELS, PolicyEnv, SimEnvConfig, SimPolicyEnv
 from .ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update
+from .conv_backbone import ConvBackboneConfig
 from .state_encoder import StateEncoder, StateEncoderConfig
 from .unet1d import UNet1DConfig
 
@@ -85,7 +86,7 @@ ENCODER_FREEZE = ('none', 'backbone', 'backbone+transformer', 'all')
 CSV_NAME, PNG_NAME, CKPT_NAME, CONFIG_NAME = 'train_log.csv', 'learning_curve.png', 'checkpoint.pt', 'config.json'
 RESUME_MAY_CHANGE = ('run.iterations', 'run.resume', 'run.device', 'run.checkpoint_every',
                      'run.plot_every', 'run.eval_episodes', 'run.eval_seed', 'run.eval_envs',
-                     'run.out_dir', 'run.threads', 'run.quiet')
+                     'run.out_dir', 'run.threads', 'run.quiet', 'run.actor_every_steps')
 """Settings a resumed run may change; any other difference from the checkpoint's config is an error."""
 
 
@@ -162,6 +163,9 @@ class RunConfig:
     """Checkpoint to continue from: a path, 'auto' (checkpoint.pt in out_dir, if any), '' = start fresh."""
     quiet: bool = False
     """No progress lines."""
+    actor_every_steps: int = 0
+    """Also keep the actor alone every this many env steps as actors/actor_<env steps>.pt (for
+    evaluation at online-step budgets: ``evaluate --planner dpa:PATH``); 0 = never."""
 
 
 @dataclass
@@ -255,7 +259,28 @@ class TrainConfig:
         return cfg
 
 
-PRESETS = {'default': TrainConfig, 'demo': TrainConfig.demo, 'tiny': TrainConfig.tiny}
+    @classmethod
+    def e2e(cls) -> 'TrainConfig':
+        """The demo's DPA with its state encoder trained end to end by PPO: 64 x 64 frames, P = 3
+        (4 frames, as a model-free CNN baseline sees them), the small convolutional backbone
+        (conv_backbone.py) instead of the frozen pretrained EfficientNet, minibatches of whole env
+        steps (the encoder runs once per env step), on the day_straight + test_traffic mix.
+        docs/dpa_training.md: what it changes, measured at equal online steps."""
+        cfg = cls.demo()
+        size = 64
+        cfg.actor = dataclasses.replace(cfg.actor, encoder=StateEncoderConfig(
+            image_size=(size, size), context_length=3, d_model=64, n_layers=1, n_heads=4, d_ff=128, state_dim=32,
+            mlp_hidden=(128, 64), dropout=0.0, backbone_type='conv',
+            conv=ConvBackboneConfig(channels=(32, 64, 64), features=256)))
+        cfg.env = SimEnvConfig.with_camera(size, size, scenarios=('day_straight', 'test_traffic'))
+        cfg.ppo = dataclasses.replace(cfg.ppo, minibatch_by='env_step', minibatch_size=320)
+        cfg.encoder = EncoderTrainingConfig(calibrate_bn=False, pretrain=False, freeze='none')
+        cfg.run = dataclasses.replace(cfg.run, iterations=400, out_dir='runs/dpa/e2e', eval_episodes=0,
+                                      actor_every_steps=10240)
+        return cfg
+
+
+PRESETS = {'default': TrainConfig, 'demo': TrainConfig.demo, 'tiny': TrainConfig.tiny, 'e2e': TrainConfig.e2e}
 
 
 # ----------------------------------------------------------------------------- command line
@@ -461,7 +486,7 @@ def warmup_clips(actor: DiffusionPolicyActor, cfg: TrainConfig,
     """
     run, p = cfg.run, actor.cfg.encoder.context_length
     env = SimPolicyEnv(run.n_envs, config=cfg.env, context_length=p, action_space=actor.action_space,
-                       rank=10_000)
+                       rank=10_000, split='train')
     gen = torch.Generator(device=device).manual_seed(run.seed + 777)
     clips, labels = [], []
     obs = env.reset(run.seed + 777)
@@ -731,7 +756,9 @@ def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tens
             inputs.append(tokens)
         for i in torch.nonzero(trunc).flatten().tolist():
             final_obs.append((t, i, info['final_obs'][i]))
-        episodes += [e for e in info['episode'] if e is not None]
+        ended = [e for e in info['episode'] if e is not None]
+        check_training_episodes(ended)   # an evaluation start is never trained on
+        episodes += ended
         ticks += int(info['ticks'].sum())
         obs = next_obs
     with torch.inference_mode():
@@ -785,7 +812,7 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
         actor.load(resume_path)
         actor.eval()
     env = SimPolicyEnv(run.n_envs, config=cfg.env, context_length=cfg.actor.encoder.context_length,
-                       action_space=actor.action_space, rank=ddp.rank)
+                       action_space=actor.action_space, rank=ddp.rank, split='train')
     generators = {'rollout': torch.Generator(device=device).manual_seed(run.seed * 7919 + ddp.rank),
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
     eval_ref: dict[str, float] = {}
@@ -914,6 +941,10 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
         stop_now = torch.tensor([float(stop_request is not None and stop_request.requested)],
                                 dtype=torch.float64, device=device)
         stop_now = bool(ddp.all_reduce_sum(stop_now).item() > 0)  # every rank stops at the same iteration
+        every = run.actor_every_steps
+        if ddp.main and every > 0 and env_steps // every > (env_steps - steps_per_iter) // every:
+            actor.save(out_dir / 'actors' / f'actor_{env_steps:07d}.pt',
+                       extra={'env_steps': env_steps, 'iteration': iteration, 'train_config': cfg.to_dict()})
         if ((run.checkpoint_every > 0 and iteration % run.checkpoint_every == 0) or iteration == run.iterations
                 or stop_now):
             save_checkpoint(iteration)
