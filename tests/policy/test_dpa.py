@@ -88,6 +88,22 @@ def test_incompatible_checkpoint_names_the_difference(tmp_path):
     assert config_diff({'a': {'b': 1}}, {'a': {'b': 1}}) == []
 
 
+def test_a_checkpoint_from_before_a_config_field_loads_with_the_default(tmp_path):
+    """Fields added to the config later (e.g. encoder.backbone_type) are absent from older
+    checkpoints: they take their defaults, and only real differences are refused."""
+    actor = DiffusionPolicyActor(tiny_dpa_config())
+    path = actor.save(tmp_path / 'old.pt')
+    payload = torch.load(path, weights_only=True)
+    del payload['config']['encoder']['backbone_type'], payload['config']['encoder']['conv']
+    torch.save(payload, path)
+    rebuilt = DiffusionPolicyActor.from_checkpoint(path)
+    assert rebuilt.cfg == actor.cfg and rebuilt.cfg.encoder.backbone_type == 'efficientnet'
+    payload['config']['encoder']['backbone_type'] = 'conv'
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match='backbone_type'):
+        actor.load(path)
+
+
 @pytest.mark.parametrize('content', [b'', b'not a checkpoint at all', 'truncated', 'foreign'])
 def test_corrupt_checkpoint_raises_a_clear_error(tmp_path, content):
     path = tmp_path / 'bad.pt'

@@ -257,7 +257,12 @@ class DiffusionPolicyActor(nn.Module):
         from this actor's (the message names every differing field).
         """
         payload = self.read_checkpoint(path, map_location=self.device)
-        diffs = config_diff(payload['config'], self.cfg.to_dict())
+        stored = payload['config']
+        try:   # fields added since the checkpoint was written take their defaults
+            stored = DPAConfig.from_dict(stored).to_dict()
+        except (TypeError, ValueError):
+            pass   # compared as stored: the diff names what does not fit
+        diffs = config_diff(stored, self.cfg.to_dict())
         if diffs:
             raise ValueError(f'checkpoint {path} does not match this actor\'s config: ' + '; '.join(diffs))
         try:
