@@ -22,6 +22,7 @@ setup(
         'console_scripts': [
             'rule_planner = i2d_policy.rule_planner_node:main',
             'dpa_policy = i2d_policy.dpa_policy_node:main',
+            'evaluate = i2d_policy.evaluate:main',
         ],
     },
 )

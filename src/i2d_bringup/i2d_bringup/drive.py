@@ -193,6 +193,20 @@ def required_subscribers(args) -> list[str]:
     return [f'{t}:{n}' for t, n in sorted(counts.items())]
 
 
+def plot_trajectories(path: Path, scenario: str, trajectories, results) -> None:
+    """``trajectories.png``: every episode's odom path on the scenario's road (lane lines drawn by
+    :mod:`i2d_sim_bridge.topdown`, the same module as ``evaluate``'s pictures), each end marked by
+    its reason. ``trajectories``: ``(label, [(x, y), ...])`` per episode started, in the map frame;
+    ``results``: the EpisodeResults of those that ended. No traffic: that would need sim/traffic."""
+    import numpy as np
+    from i2d_sim_bridge.topdown import RoadLines, draw_paths
+
+    reasons = [r.end_reason for r in results] + [''] * max(0, len(trajectories) - len(results))
+    paths = [(label, np.asarray(pts, dtype=np.float64).reshape(-1, 2), reason)
+             for (label, pts), reason in zip(trajectories, reasons)]
+    draw_paths(RoadLines.from_scenario(scenario), paths, title=f'{scenario}: ego paths (odom)', out=path)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else free_domain_id()
@@ -257,7 +271,12 @@ def main(argv=None) -> int:
             {'summary': summary, 'episodes': [r.as_dict() for r in results],
              'args': {k: str(v) for k, v in vars(args).items()}}, indent=2))
         if not args.no_plot:
-            client.plot_trajectories(run_dir / 'trajectories.png')
+            try:
+                plot_trajectories(run_dir / 'trajectories.png', args.scenario, client.trajectories, results)
+            except Exception as exc:  # the picture must never cost the run its metrics
+                print(f'drive: top-down picture failed ({type(exc).__name__}: {exc}); plain plot instead',
+                      file=sys.stderr)
+                client.plot_trajectories(run_dir / 'trajectories.png')
         print(f'drive: metrics in {run_dir / "metrics.json"}')
     if args.record is not None and code == 0:
         print(f'drive: bag in {args.record}')
