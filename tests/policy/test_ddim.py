@@ -51,6 +51,23 @@ def test_eta_positive_seeds():
     assert a.abs().max() <= 1.0  # final clip
 
 
+def test_noise_scale_zero_follows_each_steps_mode():
+    """noise_scale=0 with eta=1: no seed matters, the chain starts at x = 0 and every entry is the
+    previous step's Gaussian mean (the greedy policy of the chain PPO trains)."""
+    net, s = UNet1D(tiny_unet_config()), make()
+    cond = torch.randn(3, 32)
+    a = s.sample(net, cond, seed=1, eta=1.0, noise_scale=0.0, return_chain=True)
+    b = s.sample(net, cond, seed=2, eta=1.0, noise_scale=0.0)
+    assert torch.allclose(a.x0, b.x0, atol=1e-5) and torch.equal(a.chain[:, 0], torch.zeros(3, H, NB))
+    assert torch.equal(a.x0, s.sample(net, cond, seed=2, eta=1.0, noise_scale=0.0, return_chain=True).x0)
+    assert torch.equal(a.chain[:, 1:-1], a.means[:, :-1])   # the last entry is clipped
+    zero_start = s.sample(net, cond, seed=3, eta=0.0, x_init=torch.zeros(3, H, NB)).x0
+    assert not torch.allclose(a.x0, zero_start)   # eta=0 DDIM is a different chain
+    half = s.sample(net, cond, seed=1, eta=1.0, noise_scale=0.5, return_chain=True)
+    full = s.sample(net, cond, seed=1, eta=1.0, return_chain=True)
+    assert torch.allclose(half.chain[:, 0], 0.5 * full.chain[:, 0])
+
+
 def test_chain_outputs_and_consistency_with_log_prob():
     net, s = UNet1D(tiny_unet_config()), make(n_steps=6)
     cond = torch.randn(3, 32)

@@ -251,13 +251,16 @@ class DDIMSampler:
                generator: torch.Generator | None = None, seed: int | None = None,
                eta: float | None = None, return_chain: bool = False,
                x_init: torch.Tensor | None = None, horizon: int | None = None,
-               n_bins: int | None = None) -> SampleOutput:
+               n_bins: int | None = None, noise_scale: float = 1.0) -> SampleOutput:
         """Run the K denoising steps for a batch of states.
 
         cond (B, cond_dim) -> :class:`SampleOutput` with x0 (B, H, n_bins); with ``return_chain``
         also chain (B, K+1, H, n_bins), means (B, K, H, n_bins), stds (K,), log_probs (B, K).
         ``seed`` or ``generator`` makes the draw reproducible; ``eta`` defaults to cfg.eta and
         ``eta = 0`` is deterministic. ``x_init`` (B, H, n_bins) replaces the initial noise.
+        ``noise_scale`` multiplies the initial noise and every step's noise: 0 follows the MODE of
+        each step's Gaussian of the eta chain from x = 0 (the deterministic policy of the chain PPO
+        trained, as a categorical policy's argmax; ``eta = 0`` is a different chain, plain DDIM).
         H and n_bins come from ``x_init``, else ``horizon`` / ``n_bins``, else ``model.cfg``.
         No gradients (inference mode): PPO recomputes log-probs with :meth:`log_prob`.
         """
@@ -280,10 +283,14 @@ class DDIMSampler:
         with torch.inference_mode():
             x = x_init.to(self.device, torch.float32).clone() if x_init is not None else \
                 torch.randn(shape, generator=gen, device=self.device)
+            if noise_scale != 1.0 and x_init is None:
+                x = x * float(noise_scale)
             noise = None
             if stochastic:
                 noise = torch.randn((k,) + shape, generator=gen, device=self.device)
                 noise.clamp_(-cfg.noise_clip, cfg.noise_clip)
+                if noise_scale != 1.0:
+                    noise = noise * float(noise_scale)
                 noise = noise.unbind(0)
             fast = hasattr(model, 'film') and hasattr(model, 'forward_with_film')
             if fast:  # FiLM of every step in one call: (K*B, F) -> K tensors (B, F)

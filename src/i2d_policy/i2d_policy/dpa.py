@@ -167,7 +167,7 @@ class DiffusionPolicyActor(nn.Module):
     def predict_action(self, frames: torch.Tensor | None = None, state: torch.Tensor | None = None,
                        seed: int | None = None, generator: torch.Generator | None = None,
                        eta: float = 0.0, return_chain: bool = False,
-                       eps_net: Any = None) -> dict[str, torch.Tensor]:
+                       eps_net: Any = None, noise_scale: float = 1.0) -> dict[str, torch.Tensor]:
         """Plan from frames or from a state (exactly one of them); call ``eval()`` first for a
         deterministic state (BatchNorm statistics, dropout).
 
@@ -178,6 +178,8 @@ class DiffusionPolicyActor(nn.Module):
             eta: 0 = deterministic DDIM (evaluation, the default); 1 = the fine-tuning policy.
             return_chain: also return the denoising chain and its per-step Gaussians.
             eps_net: a faster stand-in for ``self.unet`` (e.g. :meth:`trace_unet`).
+            noise_scale: scales the initial and per-step noise; 0 with eta = 1 = the mode of the
+                trained chain at every step (the greedy policy, :meth:`DDIMSampler.sample`).
 
         Returns a dict of tensors (no gradients):
             bins (B, H) int64, onehot (B, H, n_bins) float32, dy (B, H) float32 metres,
@@ -197,7 +199,7 @@ class DiffusionPolicyActor(nn.Module):
             a = self.action_space
             out: SampleOutput = self.sampler.sample(eps_net or self.unet, state, generator=generator,
                                                     seed=seed, eta=eta, return_chain=return_chain,
-                                                    horizon=a.horizon, n_bins=a.n_bins)
+                                                    horizon=a.horizon, n_bins=a.n_bins, noise_scale=noise_scale)
             bins = a.onehot_to_bins(out.x0)
             result = {'bins': bins, 'onehot': a.bins_to_onehot(bins), 'dy': a.bins_to_dy(bins),
                       'x0': out.x0, 'state': state, 'value': self.value(state)}

@@ -78,13 +78,15 @@ def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int =
     return [ep for r in results for ep in r]
 
 
-def dpa_plan(actor: DiffusionPolicyActor, eta: float, seed: int) -> PlanFn:
-    """The actor as a PlanFn (its sampler's noise from one generator seeded by ``seed``)."""
+def dpa_plan(actor: DiffusionPolicyActor, eta: float, seed: int, noise: float = 1.0) -> PlanFn:
+    """The actor as a PlanFn (its sampler's noise from one generator seeded by ``seed``, scaled by
+    ``noise``: 0 with eta 1 is the greedy policy, the mode of every step of the trained chain)."""
     gen = torch.Generator(device=actor.device).manual_seed(int(seed))
 
     def plan(obs: torch.Tensor, env: SimPolicyEnv) -> np.ndarray:
         with torch.no_grad():
-            return actor.predict_action(frames=obs.to(actor.device), generator=gen, eta=eta)['bins'].cpu().numpy()
+            return actor.predict_action(frames=obs.to(actor.device), generator=gen, eta=eta,
+                                        noise_scale=noise)['bins'].cpu().numpy()
     return plan
 
 
