@@ -122,3 +122,22 @@ def test_corrupt_checkpoint_raises_a_clear_error(tmp_path, content):
         DiffusionPolicyActor.from_checkpoint(path)
     with pytest.raises(FileNotFoundError):
         actor.load(tmp_path / 'missing.pt')
+
+
+def test_predict_mode_is_the_per_waypoint_majority_of_the_policys_draws():
+    actor = DiffusionPolicyActor(tiny_dpa_config()).eval()
+    f = frames(2)
+    out = actor.predict_mode(f, samples=7, seed=3, eta=1.0)
+    assert out['bins'].shape == (2, 9) and out['agreement'].shape == (2, 9)
+    # the same draws by hand: the state repeated 7 times, one sampler call with the same seed
+    with torch.no_grad():
+        state = actor.encoder(f)
+    draws = actor.predict_action(state=state.repeat_interleave(7, 0), seed=3, eta=1.0)['bins'].view(2, 7, 9)
+    for b in range(2):
+        for h in range(9):
+            values, counts = torch.unique(draws[b, :, h], return_counts=True)
+            assert out['bins'][b, h] == values[counts.argmax()]   # unique sorts: ties go to the lower bin
+            assert out['agreement'][b, h] == pytest.approx(float(counts.max()) / 7)
+    assert torch.equal(actor.predict_mode(f, samples=7, seed=3, eta=1.0)['bins'], out['bins'])
+    with pytest.raises(ValueError):
+        actor.predict_mode(f, samples=0)

@@ -207,6 +207,28 @@ class DiffusionPolicyActor(nn.Module):
                 result.update(chain=out.chain, means=out.means, stds=out.stds, log_probs=out.log_probs)
         return result
 
+    def predict_mode(self, frames: torch.Tensor, samples: int, generator: torch.Generator | None = None,
+                     seed: int | None = None, eta: float = 1.0, noise_scale: float = 1.0) -> dict[str, torch.Tensor]:
+        """A deterministic plan from the policy's own distribution: ``samples`` plans per state
+        (the encoder runs once), then per waypoint the bin drawn most often (ties: the lower bin).
+        What argmax is for a categorical policy; a single DDIM draw at eta 0 follows another chain
+        than the one PPO trains. Returns bins / onehot / dy (B, H...), ``agreement`` (B, H): the
+        share of samples that drew the chosen bin, state and value."""
+        if samples < 1:
+            raise ValueError(f'samples must be >= 1, got {samples}')
+        self._sync_sampler()
+        with torch.inference_mode():
+            state = self.encoder(frames.to(self.device))
+        out = self.predict_action(state=state.repeat_interleave(samples, 0), generator=generator, seed=seed,
+                                  eta=eta, noise_scale=noise_scale)
+        a = self.action_space
+        drawn = out['bins'].view(state.shape[0], samples, a.horizon)              # (B, N, H)
+        counts = torch.nn.functional.one_hot(drawn, a.n_bins).sum(dim=1)           # (B, H, n_bins)
+        bins = counts.argmax(dim=-1)
+        agreement = counts.max(dim=-1).values.float() / samples
+        return {'bins': bins, 'onehot': a.bins_to_onehot(bins), 'dy': a.bins_to_dy(bins), 'agreement': agreement,
+                'state': state, 'value': out['value'].view(state.shape[0], samples)[:, 0]}
+
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: str | os.PathLike, extra: dict[str, Any] | None = None) -> Path:
         """Write a checkpoint atomically (temp file in the same folder, then os.replace).

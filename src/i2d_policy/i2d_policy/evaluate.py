@@ -14,7 +14,8 @@ Planner specs (``--planner``, repeatable; ``[...]`` optional; ``name=LABEL`` ren
 - ``dpa[:PATH][:eta=E][:noise=S]``: a DPA checkpoint (default the shipped ``models/dpa_default.pt``),
   DDIM eta E (default 0, deterministic), its sampler noise seeded by the evaluation seed and scaled by
   S (default 1; ``eta=1:noise=0`` is the greedy policy: the mode of every step of the chain PPO
-  trains, from x = 0); the camera
+  trains, from x = 0); ``samples=N``: N plans per state and the per-waypoint majority bin (the
+  empirical mode of the policy, ``DiffusionPolicyActor.predict_mode``); the camera
   runs at the checkpoint's frame size.
 - ``sb3:PATH``: a stable-baselines3 model through :func:`i2d_policy.sb3_baselines.sb3_plan`.
 - ``keep``: ΔY = 0 at every step (keep the heading; no lane change).
@@ -110,8 +111,8 @@ def parse_planner(text: str) -> PlannerSpec:
         raise ValueError(f'planner {text!r}: sb3 needs a model path (sb3:PATH)')
     if kind in ('keep', 'rule') and (path is not None or set(options) - {'name'}):
         raise ValueError(f'planner {text!r}: {kind} takes no path and no options but name=')
-    if kind == 'dpa' and set(options) - {'eta', 'noise', 'name'}:
-        raise ValueError(f'planner {text!r}: dpa takes eta=, noise= and name= only')
+    if kind == 'dpa' and set(options) - {'eta', 'noise', 'samples', 'name'}:
+        raise ValueError(f'planner {text!r}: dpa takes eta=, noise=, samples= and name= only')
     if kind == 'sb3' and set(options) - {'name'}:
         raise ValueError(f'planner {text!r}: sb3 takes name= only')
     if kind == 'oracle' and path is not None:
@@ -209,6 +210,7 @@ def build_planner(spec: PlannerSpec, device: str = 'cpu') -> Planner:
     path = Path(spec.path) if spec.path else default_checkpoint()
     eta = float(spec.options.get('eta', 0.0))
     noise = float(spec.options.get('noise', 1.0))
+    samples = int(spec.options.get('samples', 1))
     try:
         actor = DiffusionPolicyActor.from_checkpoint(path, map_location=device)
     except (FileNotFoundError, ValueError) as exc:
@@ -216,10 +218,12 @@ def build_planner(spec: PlannerSpec, device: str = 'cpu') -> Planner:
     actor.eval()
     enc = actor.cfg.encoder
     stem = 'shipped' if spec.path is None else (path.parent.name if path.stem == 'checkpoint' else path.stem)
-    label = f'dpa {stem} eta={eta:g}' + ('' if noise == 1.0 else f' noise={noise:g}')
+    label = (f'dpa {stem} eta={eta:g}' + ('' if noise == 1.0 else f' noise={noise:g}')
+             + ('' if samples == 1 else f' mode of {samples}'))
     return Planner(str(name or label), 'dpa', (int(enc.image_size[0]), int(enc.image_size[1])),
-                   int(enc.context_length), lambda n, seed, quota: (dpa_plan(actor, eta, seed, noise), None),
-                   action_space=actor.action_space, info={'path': str(path), 'eta': eta, 'noise': noise})
+                   int(enc.context_length), lambda n, seed, quota: (dpa_plan(actor, eta, seed, noise, samples), None),
+                   action_space=actor.action_space, info={'path': str(path), 'eta': eta, 'noise': noise,
+                                                          'samples': samples})
 
 
 def unique_labels(planners: list[Planner]) -> None:

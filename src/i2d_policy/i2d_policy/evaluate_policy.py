@@ -78,13 +78,18 @@ def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int =
     return [ep for r in results for ep in r]
 
 
-def dpa_plan(actor: DiffusionPolicyActor, eta: float, seed: int, noise: float = 1.0) -> PlanFn:
+def dpa_plan(actor: DiffusionPolicyActor, eta: float, seed: int, noise: float = 1.0, samples: int = 1) -> PlanFn:
     """The actor as a PlanFn (its sampler's noise from one generator seeded by ``seed``, scaled by
-    ``noise``: 0 with eta 1 is the greedy policy, the mode of every step of the trained chain)."""
+    ``noise``: 0 with eta 1 is the greedy policy, the mode of every step of the trained chain).
+    ``samples`` > 1: draw that many plans per state and drive the per-waypoint majority bin
+    (:meth:`DiffusionPolicyActor.predict_mode`), the empirical mode of the policy."""
     gen = torch.Generator(device=actor.device).manual_seed(int(seed))
 
     def plan(obs: torch.Tensor, env: SimPolicyEnv) -> np.ndarray:
         with torch.no_grad():
+            if samples > 1:
+                return actor.predict_mode(obs.to(actor.device), samples, generator=gen, eta=eta,
+                                          noise_scale=noise)['bins'].cpu().numpy()
             return actor.predict_action(frames=obs.to(actor.device), generator=gen, eta=eta,
                                         noise_scale=noise)['bins'].cpu().numpy()
     return plan
