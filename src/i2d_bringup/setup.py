@@ -19,7 +19,11 @@ setup(
     entry_points={
         'console_scripts': [
             'drive = i2d_bringup.drive:main',
-            'topic = i2d_bringup.topic_tool:main'
+            'topic = i2d_bringup.topic_tool:main',
+            # the yardstick and the trainers, on PATH with drive (scripts/env.sh)
+            'evaluate = i2d_policy.evaluate:main',
+            'train_dpa = i2d_policy.train_dpa:main',
+            'train_sb3 = i2d_policy.sb3_baselines:main',
         ],
     },
 )
