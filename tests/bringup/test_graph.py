@@ -191,7 +191,8 @@ def test_stack_listens_on_loopback_only(tmp_path):
             os.environ['ROS_DOMAIN_ID'] = old
 
 
-def test_ctrl_c_shuts_the_stack_down(tmp_path):
+@pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
+def test_ctrl_c_shuts_the_stack_down(tmp_path, mode):
     import signal
     import time
 
@@ -199,7 +200,7 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     # can end in ~3 s on an idle machine)
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--planner', 'rule', '--quiet',
            '--episodes', '50', '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
-           '--record', str(tmp_path / 'bag')]
+           '--record', str(tmp_path / 'bag'), '--mode', mode]
     proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     deadline = time.monotonic() + 60
@@ -213,6 +214,8 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, ''.join(lines) + out
+    # a one-line message, no traceback (in realtime mode rclpy raises ExternalShutdownException)
+    assert 'drive: interrupted' in out and 'Traceback' not in out, out
     logs = tmp_path / 'run' / 'logs'
     pids_alive = subprocess.run(['pgrep', '-f', str(tmp_path)], capture_output=True, text=True).stdout.split()
     assert not pids_alive, f'processes left running: {pids_alive}'

@@ -218,6 +218,7 @@ def main(argv=None) -> int:
         return 2
 
     import rclpy
+    from rclpy.executors import ExternalShutdownException
     from .drive_client import DriveClient, GraphTimeout
 
     stack = Stack(stack_specs(args), ros_environment(domain), run_dir / 'logs')
@@ -242,8 +243,13 @@ def main(argv=None) -> int:
                   f'({result.steps} ticks in {result.wall_time:.1f} s, '
                   f'{result.sim_time / max(result.wall_time, 1e-9):.1f}x real time, '
                   f'lockstep timeouts {result.lockstep_timeouts})', flush=True)
-    except KeyboardInterrupt:
-        print('drive: interrupted, shutting down', file=sys.stderr)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        # Ctrl-C: rclpy's signal handler shuts the context down, so a spin raises
+        # ExternalShutdownException rather than KeyboardInterrupt; both are a normal stop.
+        s = client.last_status
+        partial = '' if s is None else (f' (episode so far: RC {100 * s.route_completion:.1f}%, '
+                                        f'return {s.episode_return:.2f})')
+        print(f'drive: interrupted, shutting down{partial}', file=sys.stderr)
         code = 130
     except NodeDied as exc:
         print(f'drive: {exc}', file=sys.stderr)
