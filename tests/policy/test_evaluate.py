@@ -150,3 +150,21 @@ def test_oracle_options_reach_oracle_plans(tmp_path, monkeypatch):
     data, table, _ = _read(out)
     first = data['episodes'][0]
     assert first['planner'] == 'oracle (privileged) horizon=7' and first['metrics']['success']
+
+
+def test_ros_evaluation_gives_the_cores_episodes(tmp_path, capsys):
+    """--ros drives the same starts through the graph in lockstep (drive: sim_bridge + rule_planner +
+    pid_follower as processes); lockstep is deterministic, so every episode equals the core's."""
+    args = ['--planner', 'rule', '--scenarios', 'test_traffic', '--seeds', '1', '--episodes', '2']
+    assert main(args + ['--out', str(tmp_path / 'core')]) == 0
+    assert main(args + ['--out', str(tmp_path / 'ros'), '--ros']) == 0
+    core = json.loads((tmp_path / 'core' / 'episodes.json').read_text())['episodes']
+    ros = json.loads((tmp_path / 'ros' / 'episodes.json').read_text())['episodes']
+    keys = ('seed', 'steps', 'route_completion', 'infractions', 'end_reason')
+    assert len(core) == len(ros) == 2
+    for a, b in zip(core, ros):
+        assert {k: a['metrics'][k] for k in keys} == {k: b['metrics'][k] for k in keys}
+        assert abs(a['metrics']['episode_return'] - b['metrics']['episode_return']) < 1e-6
+    assert (tmp_path / 'ros' / 'table.md').read_text().count('rule') >= 1
+    with pytest.raises(SystemExit):
+        main(args + ['--out', str(tmp_path / 'x'), '--ros', '--pictures', '1'])

@@ -62,12 +62,22 @@ DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/
                          'sim/traffic', 'plan', 'cmd')
 
 
+def episode_seeds(args) -> list[int]:
+    """The episode seeds to drive: ``--episode-seeds``, else ``--seed`` + 0 .. ``--episodes`` - 1."""
+    if args.episode_seeds:
+        return [int(v) for v in args.episode_seeds]
+    return [args.seed + i for i in range(args.episodes)]
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog='drive', description=__doc__.split('\n\n')[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument('--scenario', default='day_straight', help='scenario name (docs/scenarios.md)')
     p.add_argument('--episodes', type=int, default=1, help='episodes to drive')
     p.add_argument('--seed', type=int, default=0, help='seed of the first episode (+1 per episode)')
+    p.add_argument('--episode-seeds', type=int, nargs='+', default=None, metavar='S',
+                   help='drive exactly these episode seeds, in order (overrides --seed and --episodes; '
+                        "how `evaluate --ros` plays the evaluation starts)")
     p.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
     p.add_argument('--planner', choices=PLANNERS, default=PLANNERS[0],
                    help="'dpa': the diffusion policy actor on camera frames; "
@@ -97,6 +107,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
     p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
     args = p.parse_args(argv)
+    if args.episode_seeds:
+        args.episodes = len(args.episode_seeds)
     if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init or args.eta != 0.0):
         p.error('--checkpoint, --random-init and --eta apply to --planner dpa only')
     if args.planner != 'rule' and args.explore != 0.0:
@@ -232,8 +244,7 @@ def main(argv=None) -> int:
         t0 = time.monotonic()
         client.wait_connected(expected_subscriptions(args), args.connect_timeout)
         print(f'drive: graph connected in {time.monotonic() - t0:.1f} s', flush=True)
-        for i in range(args.episodes):
-            seed = args.seed + i
+        for i, seed in enumerate(episode_seeds(args)):
             result = client.run_episode(args.scenario, seed, args.episode_timeout,
                                         progress=not args.quiet)
             results.append(result)

@@ -34,6 +34,7 @@ reported); with ``--video`` an animated GIF of the same episodes' camera frames 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import csv
 import io
 import json
@@ -315,6 +316,47 @@ def run_cell(planner: Planner, scenario: str, eval_seed: int, episodes: int,
                                'run_episodes changed its order')
         out.append(CellEpisode(planner.label, scenario, int(eval_seed), i, j, res, done[i][j]))
     return out, calls[0] * n
+
+
+def run_cell_ros(planner: Planner, scenario: str, eval_seed: int, episodes: int,
+                 n_envs: int, timeout: float = 3600.0) -> tuple[list[CellEpisode], int]:
+    """The same cell through the ROS graph (``--ros``): ``drive`` starts sim_bridge, the planner
+    node and pid_follower as processes in lockstep and drives the cell's episode seeds (the ones
+    :func:`run_cell` plays, in the same order). Lockstep is deterministic, so for planners whose
+    plans depend only on what they observe (``rule``) the episodes equal the core's; a DPA's
+    sampler noise is drawn by the node from its own generator, so its episodes are the same starts
+    with other noise. Plans are not recorded here (no pictures)."""
+    import subprocess
+    import tempfile
+
+    if planner.kind not in ('rule', 'dpa'):
+        raise ValueError(f'--ros runs the planners the graph has nodes for (rule, dpa), not {planner.label!r}')
+    if planner.kind == 'dpa' and (planner.info.get('noise', 1.0) != 1.0 or planner.info.get('samples', 1) != 1):
+        raise ValueError(f'--ros: the dpa_policy node takes eta only, not noise= / samples= ({planner.label!r})')
+    n = max(1, min(n_envs, episodes))
+    layout = cell_layout(episodes, n)
+    seeds = [episode_schedule(eval_seed, 0, i, j, 1, 'eval')[1] for i, j in layout]
+    with tempfile.TemporaryDirectory(prefix='i2d-eval-ros-') as tmp:
+        cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--planner', planner.kind, '--scenario', scenario,
+               '--episode-seeds', *map(str, seeds), '--quiet', '--no-plot', '--run-dir', tmp]
+        if planner.kind == 'dpa':
+            cmd += ['--checkpoint', str(planner.info['path']), '--eta', str(planner.info.get('eta', 0.0))]
+        from i2d_common.dds import free_domain_id, ros_environment
+
+        cmd += ['--domain-id', str(free_domain_id())]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=ros_environment())
+        metrics = Path(tmp) / 'metrics.json'
+        if proc.returncode != 0 or not metrics.is_file():
+            raise RuntimeError(f'--ros: drive exited {proc.returncode} for {planner.label} {scenario} seed '
+                               f'{eval_seed}:\n{(proc.stdout + proc.stderr)[-2000:]}')
+        rows = json.loads(metrics.read_text())['episodes']
+    names = {f.name for f in dataclasses.fields(EpisodeResult)}
+    results = [EpisodeResult(**{k: v for k, v in r.items() if k in names}) for r in rows]
+    if [r.seed for r in results] != seeds:
+        raise RuntimeError(f'--ros: drive played episode seeds {[r.seed for r in results]}, expected {seeds}')
+    out = [CellEpisode(planner.label, scenario, int(eval_seed), i, j, res, [])
+           for (i, j), res in zip(layout, results)]
+    return out, sum(r.steps for r in results) // 10
 
 
 def replay_episode(scenario: str, episode_seed: int, plans: Sequence[Sequence[int]],
@@ -641,8 +683,10 @@ def _worker_cell(label: str, scenario: str, seed: int, episodes: int, n_envs: in
 def evaluate(planners: list[Planner], scenarios: Sequence[str], seeds: Sequence[int], episodes: int, n_envs: int = 1,
              out: Path | None = None, pictures: int = 0, video: bool = False, log: Callable[[str], None] = print,
              meta: dict[str, Any] | None = None, jobs: int = 1, specs: Sequence[str] | None = None,
-             device: str = 'cpu', threads: int = 1) -> dict[str, Any]:
+             device: str = 'cpu', threads: int = 1, ros: bool = False) -> dict[str, Any]:
     """Run every (planner, scenario, seed) cell; write the outputs to ``out`` (if given) -> the results.
+
+    ``ros``: every cell through the ROS graph (:func:`run_cell_ros`) instead of the simulator core.
 
     ``jobs`` > 1 runs the cells in that many worker processes (each rebuilds the planners from
     ``specs``, the ``--planner`` texts in the order of ``planners``); every cell is a
@@ -708,10 +752,12 @@ def evaluate(planners: list[Planner], scenarios: Sequence[str], seeds: Sequence[
                 videos_skipped = True
         write_episodes(out / 'episodes.json', [e for c2 in sorted(results) for e in results[c2]], meta)
 
+    if ros and (jobs > 1 or pictures or video):
+        raise ValueError('--ros runs one cell at a time and records no plans: no --jobs, --pictures or --video')
     if jobs <= 1:
         for c, (planner, sc, seed) in enumerate(cells):
             t = time.monotonic()
-            eps, steps_run = run_cell(planner, sc, seed, episodes, n_envs)
+            eps, steps_run = (run_cell_ros if ros else run_cell)(planner, sc, seed, episodes, n_envs)
             finished(c, eps, steps_run, time.monotonic() - t)
     else:
         import multiprocessing
@@ -783,7 +829,12 @@ def main(argv: list[str] | None = None) -> int:
                     help='also an animated GIF (camera frames + plans) of those episodes (at least 1)')
     ap.add_argument('--threads', type=int, default=1, help='torch threads')
     ap.add_argument('--device', default='cpu', help='torch device of the DPA (cpu, cuda)')
+    ap.add_argument('--ros', action='store_true',
+                    help='through the ROS graph in lockstep (drive: sim_bridge + planner node + pid_follower as '
+                         'processes), the deployment form; rule and dpa planners')
     args = ap.parse_args(argv)
+    if args.ros and (args.jobs > 1 or args.pictures or args.video):
+        ap.error('--ros runs one cell at a time and records no plans: no --jobs, --pictures or --video')
     if args.episodes < 1 or args.envs < 1 or args.jobs < 1 or args.pictures < 0:
         ap.error('--episodes, --envs and --jobs must be >= 1, --pictures >= 0')
     torch.set_num_threads(args.threads)
@@ -795,11 +846,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     unique_labels(planners)
     what = (f'{len(scenarios)} scenario(s) x {len(args.seeds)} seed(s) x {args.episodes} episodes per planner')
+    what += ' (through the ROS graph)' if args.ros else ''
     meta = {'what': what, 'argv': list(sys.argv[1:] if argv is None else argv)}
     args.out.mkdir(parents=True, exist_ok=True)
     evaluate(planners, scenarios, args.seeds, args.episodes, args.envs, out=args.out, pictures=args.pictures,
              video=args.video, meta=meta, jobs=args.jobs, specs=args.planner, device=args.device,
-             threads=args.threads)
+             threads=args.threads, ros=args.ros)
     return 0
 
 
