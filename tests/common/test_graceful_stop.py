@@ -17,8 +17,14 @@ def test_first_signal_is_a_request_and_handlers_come_back(sig):
 
 
 def test_second_signal_is_not_caught():
-    with pytest.raises(KeyboardInterrupt):
-        with GracefulStop() as stop:
-            signal.raise_signal(signal.SIGINT)
-            assert stop.requested
-            signal.raise_signal(signal.SIGINT)  # the default handler again: KeyboardInterrupt
+    # Python's own SIGINT handler as the one to come back to: a process started in the background
+    # by a shell inherits SIGINT ignored, and Python then installs none
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with GracefulStop() as stop:
+                signal.raise_signal(signal.SIGINT)
+                assert stop.requested
+                signal.raise_signal(signal.SIGINT)  # the default handler again: KeyboardInterrupt
+    finally:
+        signal.signal(signal.SIGINT, outer)
