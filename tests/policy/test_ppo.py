@@ -199,3 +199,49 @@ def test_conv_backbone_encoder_shapes_and_sizes():
         tiny_encoder_config(backbone_type='resnet')
     with pytest.raises(ValueError):
         ConvBackboneConfig(channels=(8, 16))
+
+
+def test_auxiliary_label_loss_teaches_the_encoder_what_the_labels_say():
+    """ppo.aux_label_coef: a linear head on s_t regresses per-state labels beside PPO's losses.
+    Labels that are a function of the frames (where a bright vertical bar stands, as a lane line
+    would) become readable from s_t: the head's MSE falls well below the labels' variance; misuse
+    is refused."""
+    from i2d_policy.conv_backbone import ConvBackboneConfig
+    from i2d_policy.encoder_pretraining import StateLabelHead
+
+    from .conftest import tiny_encoder_config
+    torch.manual_seed(0)
+    enc = tiny_encoder_config(backbone_type='conv', conv=ConvBackboneConfig((8, 16, 16), 24))
+    actor = DiffusionPolicyActor(tiny_dpa_config(n_steps=3, encoder=enc)).eval()   # the e2e preset's kind
+    frames = torch.full((16, 3, 3, 32, 32), 40, dtype=torch.uint8)
+    for i in range(16):
+        frames[i, :, :, :, 2 * i:2 * i + 3] = 230
+    level = torch.linspace(0, 1, 16)
+    labels = torch.stack([level * 2 - 1, 1 - level], dim=1)                 # (16, 2), variance ~0.36 / 0.09
+    out = actor.predict_action(frames=frames, seed=0, eta=1.0, return_chain=True)
+    batch = RolloutBatch(states=out['state'][None], chains=out['chain'][None], log_probs=out['log_probs'][None],
+                         rewards=torch.randn(1, 16), dones=torch.ones(1, 16), next_values=torch.zeros(1, 16),
+                         frames=frames[None], labels=labels[None], eta=1.0)
+    cfg = PPOConfig(n_epochs=4, minibatch_size=24, train_encoder=True, minibatch_by='env_step',
+                    lr_policy=3e-3, aux_label_coef=1.0)
+    head = StateLabelHead(32, 2)
+    actor.label_head = head
+    opts = make_optimizers(actor, cfg)
+    assert any(p is head.linear.weight for g in opts['policy'].param_groups for p in g['params'])
+    first = last = None
+    for _ in range(25):
+        logs = ppo_update(actor, actor.sampler, batch, cfg, opts)
+        first = logs['aux_label_mse'] if first is None else first
+        last = logs['aux_label_mse']
+    # the labels' mean variance is ~0.22
+    assert last < 0.05 < first, (first, last)
+    del actor.label_head
+    with pytest.raises(ValueError, match='label_head'):
+        ppo_update(actor, actor.sampler, batch, cfg, opts)
+    actor.label_head = head
+    with pytest.raises(ValueError, match='batch.labels'):
+        ppo_update(actor, actor.sampler, RolloutBatch(**{**batch.__dict__, 'labels': None}), cfg, opts)
+    with pytest.raises(ValueError, match='train_encoder'):
+        ppo_update(actor, actor.sampler, batch, PPOConfig(aux_label_coef=1.0), opts)
+    with pytest.raises(ValueError, match='aux_label_coef'):
+        PPOConfig(aux_label_coef=-1.0)

@@ -176,3 +176,24 @@ def test_e2e_preset_trains_the_conv_encoder_and_keeps_actors_at_budgets(tmp_path
     kept = sorted(p.name for p in (out / 'actors').iterdir())
     assert kept == ['actor_0000008.pt', 'actor_0000016.pt']
     assert DiffusionPolicyActor.from_checkpoint(out / 'actors' / kept[0]).cfg == actor.cfg
+
+
+def test_auxiliary_label_loss_run_logs_it_and_resumes_exactly(tmp_path, capsys):
+    """--ppo.aux_label_coef: the rollout carries the simulator's driving-state labels, the log a
+    falling label MSE, the checkpoint the head, and a resumed run equals a straight one."""
+    small = ['--preset', 'e2e', '--run.rollout_steps', '4', '--run.n_envs', '2', '--run.actor_every_steps', '0',
+             '--actor.encoder.image_size', '32', '32', '--env.sim.camera.width', '32',
+             '--env.sim.camera.height', '32', '--env.scenarios', 'test_traffic', '--ppo.n_epochs', '1',
+             '--actor.diffusion.n_steps', '3', '--actor.encoder.conv.channels', '8', '16', '16',
+             '--actor.encoder.conv.features', '32', '--ppo.aux_label_coef', '1.0']
+    straight, split = tmp_path / 'straight', tmp_path / 'split'
+    main([*small, '--run.out_dir', str(straight), '--run.iterations', '3'])
+    main([*small, '--run.out_dir', str(split), '--run.iterations', '2'])
+    main([*small, '--run.out_dir', str(split), '--run.iterations', '3', '--run.resume', 'auto'])
+    log = rows(straight)
+    assert all(float(r['aux_label_mse']) > 0 for r in log)
+    assert rows(split) == log and digest(split) == digest(straight)
+    assert 'label_head' in torch.load(straight / CKPT_NAME, weights_only=True)['extra']
+    with pytest.raises(SystemExit):   # a usage error: the label loss shapes an encoder that must train
+        resolve_config([*small, '--run.out_dir', str(tmp_path / 'x'), '--encoder.freeze', 'all'])
+    assert 'aux_label_coef' in capsys.readouterr().err

@@ -90,6 +90,11 @@ class PPOConfig:
     """Stop the epochs early when an epoch's mean approx KL exceeds this; <= 0 disables."""
     train_encoder: bool = False
     """Recompute s_t from the batch's frames with gradients (the encoder must be deterministic: eval mode)."""
+    aux_label_coef: float = 0.0
+    """Weight of an auxiliary loss on s_t: the MSE of a linear head (``actor.label_head``) regressing
+    the simulator's driving-state labels of each rollout state (``batch.labels``; privileged ground
+    truth that shapes the encoder's features, never an input of the policy). Needs train_encoder;
+    0 disables."""
 
     def __post_init__(self) -> None:
         if self.clip_schedule not in ('constant', 'exponential'):
@@ -102,6 +107,8 @@ class PPOConfig:
             raise ValueError(f"minibatch_by must be 'pair' or 'env_step', got {self.minibatch_by!r}")
         if self.minibatch_size < 1 or self.n_epochs < 1:
             raise ValueError('minibatch_size and n_epochs must be >= 1')
+        if self.aux_label_coef < 0:
+            raise ValueError(f'aux_label_coef must be >= 0, got {self.aux_label_coef}')
 
 
 @dataclass
@@ -129,6 +136,8 @@ class RolloutBatch:
     """(T, E, state_dim) s_{t+1}; needed by value_target='current'."""
     frames: torch.Tensor | None = None
     """(T, E, P+1, 3, H, W) the frames of s_t; needed by train_encoder."""
+    labels: torch.Tensor | None = None
+    """(T, E, n_labels) driving-state labels of s_t's last frame; needed by aux_label_coef > 0."""
     eta: float | None = None
     """DDIM eta the chains were sampled with (None: the sampler's cfg.eta)."""
 
@@ -140,7 +149,7 @@ class RolloutBatch:
                     setattr(self, f.name, v.unsqueeze(1))
         t, e = self.rewards.shape
         for name in ('states', 'chains', 'log_probs', 'dones', 'next_values', 'truncateds',
-                     'next_states', 'frames'):
+                     'next_states', 'frames', 'labels'):
             v = getattr(self, name)
             if v is not None and tuple(v.shape[:2]) != (t, e):
                 raise ValueError(f'{name} has leading shape {tuple(v.shape[:2])}, rewards {(t, e)}')
@@ -155,7 +164,7 @@ class RolloutBatch:
         """Stack T outputs of ``actor.predict_action(state=..., eta=..., return_chain=True)``
         (each for the E environments) into a batch, keeping the last ``n_ft_steps`` (default all)
         denoising steps. ``rewards`` / ``dones`` / ``next_values`` are (T, E); ``extra`` passes
-        truncateds / next_states / frames."""
+        truncateds / next_states / frames / labels."""
         if not predictions or 'chain' not in predictions[0]:
             raise ValueError('need predict_action outputs made with return_chain=True')
         k = predictions[0]['log_probs'].shape[1]
@@ -229,13 +238,24 @@ def clip_ratios(cfg: PPOConfig, n_ft_steps: int) -> torch.Tensor:
     return (cfg.clip_ratio_base + (cfg.clip_ratio - cfg.clip_ratio_base) * grow).float()
 
 
-def make_optimizers(actor: nn.Module, cfg: PPOConfig) -> dict[str, torch.optim.Optimizer]:
-    """Adam for the policy (U-Net, plus the encoder's trainable part if train_encoder) and the value head."""
+def make_optimizers(actor: nn.Module, cfg: PPOConfig,
+                    label_head: nn.Module | None = None) -> dict[str, torch.optim.Optimizer]:
+    """Adam for the policy (U-Net, plus the encoder's trainable part if train_encoder, plus the
+    auxiliary ``label_head`` (default ``actor.label_head``) if aux_label_coef > 0) and the value head."""
     policy = list(actor.unet.parameters())
     if cfg.train_encoder:
         policy += [p for p in actor.encoder.parameters() if p.requires_grad]
+    if cfg.aux_label_coef > 0:
+        policy += list((label_head if label_head is not None else _label_head(actor)).parameters())
     return {'policy': torch.optim.Adam(policy, lr=cfg.lr_policy),
             'value': torch.optim.Adam(actor.value.parameters(), lr=cfg.lr_value)}
+
+
+def _label_head(actor: nn.Module) -> nn.Module:
+    head = getattr(actor, 'label_head', None)
+    if head is None:
+        raise ValueError('aux_label_coef > 0 needs actor.label_head (a module with loss(state, labels))')
+    return head
 
 
 def _plain(t: torch.Tensor | None, device: torch.device, dtype: torch.dtype | None = None) -> torch.Tensor | None:
@@ -274,6 +294,12 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
         raise ValueError("value_target='current' needs batch.next_states")
     if cfg.train_encoder and batch.frames is None:
         raise ValueError('train_encoder needs batch.frames')
+    aux = cfg.aux_label_coef > 0
+    if aux and not cfg.train_encoder:
+        raise ValueError('aux_label_coef > 0 shapes the encoder: it needs train_encoder')
+    if aux and batch.labels is None:
+        raise ValueError('aux_label_coef > 0 needs batch.labels')
+    label_head = _label_head(actor) if aux else None
     first_step = k_total - k_ft
     eta = batch.eta
 
@@ -290,6 +316,7 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
     truncateds = _plain(batch.truncateds, device, f32)
     frames = _plain(batch.frames.reshape(n, *batch.frames.shape[2:]), device) if cfg.train_encoder else None
     next_states = None if batch.next_states is None else _plain(batch.next_states.reshape(n, -1), device, f32)
+    labels = _plain(batch.labels.reshape(n, -1), device, f32) if aux else None
 
     with torch.no_grad():
         values = actor.value(states).view(t_len, n_env)
@@ -348,6 +375,9 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
             v_loss = 0.5 * (target - v).pow(2).mean()
 
             loss = pg_loss + cfg.value_coef * v_loss
+            if aux:
+                aux_loss = label_head.loss(cond_v, labels[v_i])
+                loss = loss + cfg.aux_label_coef * aux_loss
             for opt in opts:
                 opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -373,6 +403,8 @@ def ppo_update(actor: nn.Module, sampler: DDIMSampler, batch: RolloutBatch, cfg:
                          'ratio_max_dev': float((ratio - 1).abs().max()),
                          'new_logprob_mean': float(new_lp.mean()),
                          'grad_norm': max(grad_norms) if grad_norms else float('nan')}
+                if aux:
+                    stats['aux_label_mse'] = float(aux_loss)
             if not first:
                 first = {f'first_{k}': v for k, v in stats.items()
                          if k in ('ratio_mean', 'ratio_max_dev', 'clipfrac', 'approx_kl')}

@@ -197,6 +197,8 @@ class TrainConfig:
         k = self.actor.diffusion.n_steps
         if not 0 <= self.ppo.ft_steps <= k:
             raise ValueError(f'ppo.ft_steps={self.ppo.ft_steps} must be in [0, K={k}]')
+        if self.ppo.aux_label_coef > 0 and not self.ppo.train_encoder:
+            raise ValueError("ppo.aux_label_coef > 0 shapes the encoder: it needs encoder.freeze other than 'all'")
         if self.run.rollout_steps < 1 or self.run.n_envs < 1 or self.run.iterations < 0:
             raise ValueError('run.rollout_steps and run.n_envs must be >= 1, run.iterations >= 0')
 
@@ -629,7 +631,7 @@ def parameter_digest(module: torch.nn.Module) -> str:
 
 CSV_FIELDS = ('iteration', 'env_steps', 'episodes', 'return_mean', 'route_completion', 'success_rate',
               'collision_rate', 'step_reward_mean', 'pg_loss', 'value_loss', 'approx_kl', 'clipfrac',
-              'explained_variance', 'grad_norm', 'ratio_max_dev', 'epochs', 'time_rollout_s',
+              'explained_variance', 'grad_norm', 'ratio_max_dev', 'epochs', 'aux_label_mse', 'time_rollout_s',
               'time_update_s', 'time_iteration_s', 'env_steps_per_s', 'denoise_transitions_per_s',
               'ticks_per_s', 'wall_time_s')
 TIMING_FIELDS = ('time_rollout_s', 'time_update_s', 'time_iteration_s', 'env_steps_per_s',
@@ -721,26 +723,33 @@ class _PPOView(nn.Module):
     """What :func:`~i2d_policy.ppo.ppo_update` sees: the actor's U-Net and value head, and its
     encoder taking either frames or (with a frozen backbone) the backbone's cached tokens."""
 
-    def __init__(self, actor: DiffusionPolicyActor, token_inputs: bool) -> None:
+    def __init__(self, actor: DiffusionPolicyActor, token_inputs: bool,
+                 label_head: nn.Module | None = None) -> None:
         super().__init__()
         self.unet, self.value = actor.unet, actor.value
         self.encoder = _TokenEncoder(actor.encoder) if token_inputs else actor.encoder
+        self.label_head = label_head   # the auxiliary driving-state head (ppo.aux_label_coef), or None
 
 
 def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tensor, steps: int,
                     n_ft: int, eta: float, generator: torch.Generator,
-                    keep: str = 'none') -> tuple[RolloutBatch, torch.Tensor, list[EpisodeResult], int]:
+                    keep: str = 'none', labels: bool = False
+                    ) -> tuple[RolloutBatch, torch.Tensor, list[EpisodeResult], int]:
     """``steps`` policy steps of every sub-env -> (batch, last obs, episodes that ended, ticks run).
 
     ``keep``: what the batch carries for an encoder update: 'frames' (the observations), 'tokens'
-    (their backbone tokens, for a frozen backbone) or 'none'.
+    (their backbone tokens, for a frozen backbone) or 'none'. ``labels``: the batch also carries
+    the simulator's driving-state labels of every observation (``env.driving_state()``, for
+    ``ppo.aux_label_coef``).
     """
     device = actor.device
     enc = actor.encoder
-    preds, rewards, terms, truncs, inputs, episodes = [], [], [], [], [], []
+    preds, rewards, terms, truncs, inputs, episodes, label_rows = [], [], [], [], [], [], []
     final_obs: list[tuple[int, int, torch.Tensor]] = []   # (t, env, final window) of truncations
     ticks = 0
     for t in range(steps):
+        if labels:
+            label_rows.append(env.driving_state())   # ground truth of obs's last frame, before the step
         with torch.inference_mode():
             tokens = enc.encode_frames(obs.to(device))     # (E, P+1, d_model)
             state = enc.forward_tokens(tokens)             # (E, state_dim)
@@ -771,6 +780,8 @@ def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tens
     extra = {'truncateds': torch.stack(truncs)}
     if inputs:
         extra['frames'] = torch.stack(inputs)
+    if label_rows:
+        extra['labels'] = torch.stack(label_rows)
     batch = RolloutBatch.from_predictions(preds, torch.stack(rewards), torch.stack(terms), next_values,
                                           n_ft_steps=n_ft, eta=eta, **extra)
     return batch, obs, episodes, ticks
@@ -834,7 +845,17 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
             eval_ref.update({f'before_{k}': v for k, v in before.items()})
             log(f'[eval] before training: return {before["return_mean"]:.1f} RC {before["route_completion"]:.1f}% '
                 f'SR {before["success_rate"]:.1f}%')
-    optimizers = make_optimizers(actor, cfg.ppo)
+    label_head = None
+    if cfg.ppo.aux_label_coef > 0:   # the auxiliary driving-state head (trainer state, not part of the actor)
+        label_head = StateLabelHead(cfg.actor.encoder.state_dim, len(DRIVING_STATE_LABELS)).to(device)
+        if ddp.enabled:
+            for t in label_head.state_dict().values():
+                dist.broadcast(t, src=0)
+        if payload is not None:
+            if 'label_head' not in payload['extra']:
+                raise SystemExit(f'cannot resume {resume_path}: it holds no auxiliary label head')
+            label_head.load_state_dict(payload['extra']['label_head'])
+    optimizers = make_optimizers(actor, cfg.ppo, label_head)
     start, env_steps = 0, 0
     if payload is None:
         obs = env.reset(run.seed)
@@ -860,7 +881,7 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
 
     k_total, n_ft = cfg.actor.diffusion.n_steps, cfg.n_ft_steps
     keep = 'none' if not cfg.ppo.train_encoder else ('tokens' if cfg.encoder.token_inputs else 'frames')
-    ppo_view = _PPOView(actor, token_inputs=keep == 'tokens')
+    ppo_view = _PPOView(actor, token_inputs=keep == 'tokens', label_head=label_head)
     eta = cfg.actor.diffusion.eta
     steps_per_iter = run.rollout_steps * run.n_envs * ddp.world_size
     n_params = sum(p.numel() for p in actor.parameters())
@@ -878,6 +899,8 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
                      'optimizers': {n: o.state_dict() for n, o in optimizers.items()},
                      'ranks': ranks, 'train_config': cfg.to_dict(), 'eval_ref': eval_ref,
                      'world_size': ddp.world_size}
+            if label_head is not None:
+                extra['label_head'] = label_head.state_dict()
             actor.save(out_dir / CKPT_NAME, extra=extra)
 
     stopped_at = None
@@ -886,7 +909,8 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         actor.eval()
         batch, obs, episodes, ticks = collect_rollout(actor, env, obs, run.rollout_steps, n_ft, eta,
-                                                      generators['rollout'], keep)
+                                                      generators['rollout'], keep,
+                                                      labels=label_head is not None)
         t_rollout = time.perf_counter() - t0
         step_reward_sum = float(batch.rewards.sum())
         batch.rewards = batch.rewards * run.reward_scale
@@ -916,7 +940,7 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
                'step_reward_mean': float(stats[5]) / steps_per_iter,
                **{k: ppo_logs.get(k, float('nan')) for k in ('pg_loss', 'value_loss', 'approx_kl', 'clipfrac',
                                                              'explained_variance', 'grad_norm', 'ratio_max_dev',
-                                                             'epochs')},
+                                                             'epochs', 'aux_label_mse')},
                'time_rollout_s': t_rollout, 'time_update_s': t_update, 'time_iteration_s': t_iter,
                'env_steps_per_s': steps_per_iter / t_iter,
                'denoise_transitions_per_s': steps_per_iter * n_ft / t_iter,
