@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from i2d_policy.dpa import DiffusionPolicyActor
@@ -42,3 +43,31 @@ def test_export_of_a_bad_file_fails_clearly_and_writes_nothing(tmp_path, capsys)
     assert main([str(bad), str(dest)]) == 1
     assert 'not a readable DPA checkpoint' in capsys.readouterr().err
     assert not dest.exists()
+
+
+def test_export_records_the_eta_to_drive_with_and_the_planners_use_it(tmp_path, capsys):
+    """export_actor --eta: the checkpoint names its read-out; the dpa_policy core and evaluate's
+    dpa spec take it unless given an eta, a checkpoint without one gives 0, a bad value is refused."""
+    from i2d_policy.dpa_policy_node import DPAPlanner, DPAPlannerConfig, PlannerSetupError
+    from i2d_policy.evaluate import build_planner, parse_planner
+    src = tmp_path / 'checkpoint.pt'
+    DiffusionPolicyActor(tiny_dpa_config()).save(src)
+    plain, deployed = tmp_path / 'plain.pt', tmp_path / 'eta1.pt'
+    assert main([str(src), str(plain)]) == 0 and main([str(src), str(deployed), '--eta', '1']) == 0
+    assert DiffusionPolicyActor.checkpoint_eta(plain) is None
+    assert DiffusionPolicyActor.checkpoint_eta(deployed) == 1.0
+    assert main([str(src), str(tmp_path / 'bad.pt'), '--eta', '2']) == 1
+    assert 'eta must be in [0, 1]' in capsys.readouterr().err and not (tmp_path / 'bad.pt').exists()
+
+    def planner_eta(path, **kw):
+        return DPAPlanner(DPAPlannerConfig(checkpoint=str(path), fast_path='eager', warmup=0,
+                                           encoder_threads=0, **kw)).eta
+    assert planner_eta(deployed) == 1.0 and planner_eta(plain) == 0.0 and planner_eta(deployed, eta=0.0) == 0.0
+    assert build_planner(parse_planner(f'dpa:{deployed}')).info['eta'] == 1.0
+    assert build_planner(parse_planner(f'dpa:{deployed}:eta=0')).info['eta'] == 0.0
+    assert build_planner(parse_planner(f'dpa:{plain}')).info['eta'] == 0.0
+    payload = torch.load(deployed, weights_only=True)
+    payload['extra']['deploy'] = {'eta': 'fast'}
+    torch.save(payload, tmp_path / 'odd.pt')
+    with pytest.raises(PlannerSetupError, match='deploy.eta'):
+        planner_eta(tmp_path / 'odd.pt')

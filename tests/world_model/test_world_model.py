@@ -19,7 +19,8 @@ def test_loss_shapes_and_logs(tiny_cfg, batch_factory):
     model = DiffDreamer(tiny_cfg)
     loss, logs = model.loss(batch_factory(tiny_cfg))
     assert loss.dim() == 0 and torch.isfinite(loss)
-    assert set(logs) == {'loss', 'diffusion', 'dynamics', 'structure', 'reward', 'sigma'}
+    assert set(logs) == {'loss', 'diffusion', 'dynamics', 'structure', 'reward', 'termination', 'sigma'}
+    assert logs['termination'] == 0.0  # no termination targets in the batch
     loss.backward()
     assert all(p.grad is not None for p in model.denoiser.parameters())
     _, logs = model.loss({k: v for k, v in batch_factory(tiny_cfg).items() if k != 'rewards'})

@@ -85,8 +85,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--checkpoint', type=Path, default=None,
                    help='--planner dpa: the DPA checkpoint (DiffusionPolicyActor.save); default: the '
                         'shipped one, share/i2d_policy/models/dpa_default.pt')
-    p.add_argument('--eta', type=float, default=0.0,
-                   help='--planner dpa: DDIM eta, 0 = deterministic plans, up to 1 = stochastic '
+    p.add_argument('--eta', type=float, default=None,
+                   help="--planner dpa: DDIM eta (default: the checkpoint's recommendation, export_actor "
+                        '--eta, else 0), 0 = deterministic plans, up to 1 = stochastic '
                         '(exploration, e.g. to record world-model data)')
     p.add_argument('--random-init', action='store_true',
                    help='--planner dpa: no checkpoint, an untrained random-init actor (smoke tests)')
@@ -109,7 +110,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.episode_seeds:
         args.episodes = len(args.episode_seeds)
-    if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init or args.eta != 0.0):
+    if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init or args.eta is not None):
         p.error('--checkpoint, --random-init and --eta apply to --planner dpa only')
     if args.planner != 'rule' and args.explore != 0.0:
         p.error('--explore applies to --planner rule only (the DPA explores with --eta)')
@@ -117,7 +118,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f'--explore must be in [0, 1], got {args.explore}')
     if args.explore_steps is not None and not 1 <= args.explore_steps[0] <= args.explore_steps[1]:
         p.error(f'--explore-steps needs 1 <= MIN <= MAX, got {args.explore_steps}')
-    if not 0.0 <= args.eta <= 1.0:
+    if args.eta is not None and not 0.0 <= args.eta <= 1.0:
         p.error(f'--eta must be in [0, 1], got {args.eta}')
     if args.checkpoint is not None and args.random_init:
         p.error('give --checkpoint PATH or --random-init, not both')
@@ -140,8 +141,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 def planner_spec(args) -> NodeSpec:
     """The planner node of ``--planner``."""
     if args.planner == 'dpa':
-        params: dict[str, object] = {'use_sim_time': True, 'replan_mode': 'status', 'eta': float(args.eta),
-                                     'seed': int(args.seed)}
+        params: dict[str, object] = {'use_sim_time': True, 'replan_mode': 'status', 'seed': int(args.seed)}
+        if args.eta is not None:   # else the node takes the checkpoint's recommendation
+            params['eta'] = float(args.eta)
         if args.checkpoint is not None:
             params['checkpoint'] = str(Path(args.checkpoint).resolve())
         else:

@@ -274,6 +274,23 @@ class DiffusionPolicyActor(nn.Module):
             raise ValueError(f'{path}: no encoder.image_size in its config') from exc
         return int(h), int(w)
 
+    @classmethod
+    def checkpoint_eta(cls, path: str | os.PathLike) -> float | None:
+        """The DDIM eta a checkpoint recommends for driving (``extra['deploy']['eta']``, written by
+        ``export_actor --eta``: the read-out measured best for that actor), or None if it names none.
+        ValueError if the file is unreadable or the value is not in [0, 1]."""
+        extra = cls.read_checkpoint(path).get('extra') or {}
+        deploy = extra.get('deploy') if isinstance(extra, dict) else None
+        if not isinstance(deploy, dict) or 'eta' not in deploy:
+            return None
+        try:
+            eta = float(deploy['eta'])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f'{path}: extra.deploy.eta is not a number ({deploy["eta"]!r})') from exc
+        if not 0.0 <= eta <= 1.0:
+            raise ValueError(f'{path}: extra.deploy.eta must be in [0, 1], got {eta}')
+        return eta
+
     def load(self, path: str | os.PathLike) -> dict[str, Any]:
         """Load weights saved by :meth:`save` into this actor; returns the checkpoint's ``extra``.
 

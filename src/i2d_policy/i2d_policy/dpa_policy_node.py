@@ -109,8 +109,9 @@ class DPAPlannerConfig:
     """Base seed: each plan's noise comes from :func:`plan_seed` of this and the tick."""
     device: str = 'auto'
     """'auto' (cuda if available, else cpu), 'cpu', 'cuda', 'cuda:N'."""
-    eta: float = 0.0
-    """DDIM eta: 0 = deterministic DDIM (evaluation); > 0 stochastic (exploration, 1 = fine-tuning)."""
+    eta: float = -1.0
+    """DDIM eta: 0 = deterministic DDIM; > 0 stochastic (1 = the policy PPO fine-tunes); -1 = the
+    checkpoint's recommendation (``export_actor --eta``), 0 where it names none or for a random init."""
     fast_path: str = 'unrolled'
     """One of :data:`FAST_PATHS`. 'unrolled' is the fastest plan (one graph for the K steps) and
     costs a few seconds of tracing at start (K = 50: ~2 s); 'traced' starts faster."""
@@ -142,8 +143,8 @@ class DPAPlannerConfig:
             problems.append(f'context_length must be >= -1 (-1 = the checkpoint\'s), got {self.context_length}')
         if len(self.image_size) != 2 or min(self.image_size) < 0:
             problems.append(f'image_size must be (height, width) >= 0, got {self.image_size}')
-        if not (np.isfinite(self.eta) and 0.0 <= self.eta <= 1.0):
-            problems.append(f'eta must be in [0, 1], got {self.eta}')
+        if not (np.isfinite(self.eta) and (0.0 <= self.eta <= 1.0 or self.eta == -1.0)):
+            problems.append(f"eta must be in [0, 1], or -1 for the checkpoint's, got {self.eta}")
         if self.threads < 0 or self.warmup < 0:
             problems.append('threads and warmup must be >= 0')
         if self.encoder_threads < -1:
@@ -376,6 +377,14 @@ class DPAPlanner:
         self.actor = actor
         self.action_space: ActionSpace = actor.action_space
         self.eta = float(cfg.eta)
+        if self.eta < 0:   # the checkpoint's recommendation
+            recommended = None
+            if cfg.checkpoint:
+                try:
+                    recommended = DiffusionPolicyActor.checkpoint_eta(Path(cfg.checkpoint).expanduser())
+                except (ValueError, FileNotFoundError) as exc:
+                    raise PlannerSetupError(f'checkpoint {cfg.checkpoint!r}: {exc}') from exc
+            self.eta = 0.0 if recommended is None else recommended
         self.fast_path = cfg.fast_path
         self._encoder: Any = actor.encoder
         self._eps_net: Any = None
@@ -599,8 +608,8 @@ PARAMS = (
     ParamSpec('seed', 'base seed of the sampling noise (per plan: mixed with episode and step, or the '
               'frame stamp in period mode)', (0, 2 ** 31 - 1)),
     ParamSpec('device', "'auto' (cuda if available, else cpu), 'cpu', 'cuda' or 'cuda:N'", read_only=True),
-    ParamSpec('eta', 'DDIM eta: 0 = deterministic (evaluation), > 0 stochastic exploration '
-              '(1 = the fine-tuning policy)', (0.0, 1.0), True),
+    ParamSpec('eta', 'DDIM eta: 0 = deterministic, > 0 stochastic (1 = the policy PPO fine-tunes); '
+              "-1 = the checkpoint's recommendation (export_actor --eta), else 0", (-1.0, 1.0), True),
     ParamSpec('replan_mode', "'status': plan on sim/status plan_due ticks (simulator); 'period': every "
               'replan_period s of frame stamps, no sim/status (a real camera)', read_only=True),
     ParamSpec('replan_period', "period mode: seconds of frame stamps between plans, which is also the "
@@ -614,7 +623,7 @@ PARAMS = (
 
 DEFAULTS: dict[str, Any] = {
     'checkpoint': '', 'allow_random_init': False, 'denoising_steps': 0, 'context_length': -1,
-    'image_width': 0, 'image_height': 0, 'seed': 0, 'device': 'auto', 'eta': 0.0,
+    'image_width': 0, 'image_height': 0, 'seed': 0, 'device': 'auto', 'eta': -1.0,
     'replan_mode': 'status', 'replan_period': 0.5, 'fast_path': DPAPlannerConfig.fast_path,
     'threads': DPAPlannerConfig.threads, 'encoder_threads': DPAPlannerConfig.encoder_threads,
 }

@@ -12,7 +12,8 @@ seed, ``--episodes`` and ``--envs`` only, so every planner sees the same ones.
 Planner specs (``--planner``, repeatable; ``[...]`` optional; ``name=LABEL`` renames any row):
 
 - ``dpa[:PATH][:eta=E][:noise=S]``: a DPA checkpoint (default the shipped ``models/dpa_default.pt``),
-  DDIM eta E (default 0, deterministic), its sampler noise seeded by the evaluation seed and scaled by
+  DDIM eta E (default: the checkpoint's recommendation, ``export_actor --eta``, else 0), its
+  sampler noise seeded by the evaluation seed and scaled by
   S (default 1; ``eta=1:noise=0`` is the greedy policy: the mode of every step of the chain PPO
   trains, from x = 0); ``samples=N``: N plans per state and the per-waypoint majority bin (the
   empirical mode of the policy, ``DiffusionPolicyActor.predict_mode``); the camera
@@ -209,13 +210,14 @@ def build_planner(spec: PlannerSpec, device: str = 'cpu') -> Planner:
     from .dpa import DiffusionPolicyActor
 
     path = Path(spec.path) if spec.path else default_checkpoint()
-    eta = float(spec.options.get('eta', 0.0))
     noise = float(spec.options.get('noise', 1.0))
     samples = int(spec.options.get('samples', 1))
     try:
         actor = DiffusionPolicyActor.from_checkpoint(path, map_location=device)
+        recommended = DiffusionPolicyActor.checkpoint_eta(path)
     except (FileNotFoundError, ValueError) as exc:
         raise ValueError(f'planner {spec.text!r}: {exc}') from exc
+    eta = float(spec.options['eta']) if 'eta' in spec.options else (recommended or 0.0)
     actor.eval()
     enc = actor.cfg.encoder
     stem = 'shipped' if spec.path is None else (path.parent.name if path.stem == 'checkpoint' else path.stem)

@@ -6,8 +6,10 @@ A training checkpoint (``train_dpa``'s ``checkpoint.pt``) also holds the optimiz
 RNG and environment state: 2-3x the weights, and nothing the ``dpa_policy`` node uses. The export
 keeps the actor (``DiffusionPolicyActor.save`` format, read with ``weights_only=True``) and puts in
 its ``extra``: the source file's name and SHA-256, the training iteration and env steps, the
-training config, and the run's ``eval.json`` when it lies beside the source. The file is written
-atomically (temp file, then rename).
+training config, and the run's ``eval.json`` when it lies beside the source. ``--eta E`` records
+the DDIM eta the actor should drive with (``extra['deploy']['eta']``; ``dpa_policy``, ``drive``
+and ``evaluate`` use it unless told otherwise): which read-out drives best has to be measured per
+actor (docs/dpa_training.md). The file is written atomically (temp file, then rename).
 """
 from __future__ import annotations
 
@@ -31,8 +33,11 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def export_actor(source: Path, dest: Path, note: str = '') -> dict:
-    """Write the actor of ``source`` to ``dest``; returns the ``extra`` written."""
+def export_actor(source: Path, dest: Path, note: str = '', eta: float | None = None) -> dict:
+    """Write the actor of ``source`` to ``dest``; returns the ``extra`` written. ``eta``: the DDIM
+    eta to drive with (kept as ``extra['deploy']['eta']``), None to name none (then 0 is used)."""
+    if eta is not None and not 0.0 <= float(eta) <= 1.0:
+        raise ValueError(f'eta must be in [0, 1], got {eta}')
     source, dest = Path(source), Path(dest)
     payload = DiffusionPolicyActor.read_checkpoint(source)
     actor = DiffusionPolicyActor.from_checkpoint(source)  # validates config and weights
@@ -47,6 +52,8 @@ def export_actor(source: Path, dest: Path, note: str = '') -> dict:
             raise ValueError(f'{eval_json} is not valid JSON: {exc}') from exc
     if note:
         extra['note'] = note
+    if eta is not None:
+        extra['deploy'] = {'eta': float(eta)}
     actor.save(dest, extra=extra)
     return extra
 
@@ -56,9 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('source', type=Path, help="train_dpa's checkpoint.pt (or any DPA checkpoint)")
     ap.add_argument('dest', type=Path, help='where to write the actor-only checkpoint')
     ap.add_argument('--note', default='', help='free text kept in the checkpoint (how it was trained)')
+    ap.add_argument('--eta', type=float, default=None,
+                    help='the DDIM eta this actor drives with by default (0 = deterministic DDIM, 1 = the '
+                         'stochastic policy PPO trained); omitted: none recorded, users get 0')
     args = ap.parse_args(argv)
     try:
-        extra = export_actor(args.source, args.dest, args.note)
+        extra = export_actor(args.source, args.dest, args.note, args.eta)
     except (FileNotFoundError, ValueError) as exc:
         print(f'export_actor: {exc}', file=sys.stderr)
         return 1

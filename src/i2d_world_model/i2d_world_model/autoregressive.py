@@ -16,7 +16,7 @@ reward head are used. Measured at the default preset (2 CPU threads): 1.67 M par
   that step's motion (plan_warp.relative_poses of the trajectory's poses: translation and turn).
 - Training: for each clip, one step j in [0, H) is drawn uniformly; frames j .. j+P+1 of the clip
   are the context and the target. With one future frame L_dynamics is 0 (losses.py). The reward
-  head is trained exactly as DiffDreamer's, on all H recorded windows.
+  head (and the termination head) are trained exactly as DiffDreamer's, on all H recorded windows.
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ class AutoregressiveWorldModel(WorldModelBase):
         net = VideoUNet(cfg.unet, n_frames=cfg.context_frames + 1, horizon=1, traj_dim=cfg.trajectory.embed_dim,
                         guide_channels=self.guide_channels)
         self.denoiser = Denoiser(net, cfg.edm)
+        self._add_termination_head()
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         """L_M on one randomly chosen step per clip (batch as DiffDreamer.loss)."""
@@ -68,18 +69,17 @@ class AutoregressiveWorldModel(WorldModelBase):
             motion = relative_poses(self.warp.poses(traj))[torch.arange(b, device=frames.device), j][:, None]  # (B, 1, 3)
             guide = self.guide_from_poses(x[:, n_ctx - 1], motion, keep)
         denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], self.traj_embed(step, keep=keep), guide)
-        r_pred = r_true = None
-        if batch.get('rewards') is not None:
-            r_true = self._rewards(batch['rewards'], b)
-            r_pred = self.reward_head(frames, traj)
-        loss, logs = world_model_loss(denoised, x, sigma, n_ctx, r_pred, r_true, cfg.loss, cfg.edm.sigma_data)
+        heads = self._head_targets(frames, traj, batch)  # on all H recorded windows, as DiffDreamer's
+        loss, logs = world_model_loss(denoised, x, sigma, n_ctx, heads.get('reward_pred'), heads.get('reward_target'),
+                                      cfg.loss, cfg.edm.sigma_data, heads.get('termination_logits'),
+                                      heads.get('termination_target'))
         logs['sigma'] = sigma.mean().item()
         return loss, logs
 
     @torch.no_grad()
     def imagine(self, context, trajectory, seed: int | torch.Generator | None = None, n_steps: int | None = None,
                 sampler: str | None = None, return_clip: bool = False) -> dict[str, torch.Tensor]:
-        """As DiffDreamer.imagine: {'frames': (B, H, 3, h, w) uint8, 'rewards': (B, H)[, 'clip']}."""
+        """As DiffDreamer.imagine: {'frames': (B, H, 3, h, w) uint8, 'rewards': (B, H)[, 'terminations'][, 'clip']}."""
         cfg = self.config
         ctx = self._frames(context, cfg.context_frames, 'context')
         traj = self._trajectory(trajectory, ctx.shape[0])
@@ -94,8 +94,4 @@ class AutoregressiveWorldModel(WorldModelBase):
                 fn = self.denoise_fn(window[:, -1], self.traj_embed(steps[:, i:i + 1]), guide=guide)
                 new = sample(fn, window, 1, cfg.edm, gen, n_steps, sampler)[:, -1:]
                 clip = torch.cat([clip, frames_to_uint8(new)], dim=1)
-            rewards = self.reward_head(clip, traj).float()
-        out = {'frames': clip[:, cfg.context_frames:], 'rewards': rewards}
-        if return_clip:
-            out['clip'] = clip
-        return out
+        return self.imagined(clip, traj, return_clip)

@@ -14,6 +14,10 @@ the weights is equal; the fields in RUNTIME_KEYS (sampler settings, training-onl
 differ, and the model keeps its own. `load_state(..., add_guide=True)` also loads a model trained
 without the plan-warp guide into one with it (fine-tuning): the stem's new input channels start at
 zero, so the widened model first computes exactly what the stored one did.
+`load_state(..., add_termination=True)` loads a checkpoint written before the termination head
+existed into a model with one (the head keeps its fresh init; train it, e.g. with
+`train_world_model --init-from OLD.pt --heads-only`). Loaded on its own (`DiffDreamer.load`), such
+a checkpoint gives a model without the head (config.termination_head is False for it).
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ FORMAT_VERSION = 1
 RUNTIME_KEYS = frozenset({
     'edm.P_mean', 'edm.P_std', 'edm.sigma_min', 'edm.sigma_max', 'edm.rho', 'edm.n_sampling_steps',
     'edm.sampler', 'edm.guidance_scale', 'loss.lambda_dynamics', 'loss.lambda_structure',
-    'loss.lambda_reward', 'loss.context_dropout', 'trajectory.dropout', 'unet.dropout',
+    'loss.lambda_reward', 'loss.context_dropout', 'loss.lambda_termination', 'loss.termination_pos_weight',
+    'trajectory.dropout', 'unet.dropout',
 })
 """Config fields that do not affect the weights' meaning; they may differ between checkpoint and model."""
 
@@ -125,19 +130,28 @@ def check_encoder(path, payload: dict[str, Any], has_external: bool) -> None:
 GUIDE_KEYS = ('plan_warp', 'warp.')
 """Config fields of the plan-warp guide (plan_warp.py), which add_guide loading may add."""
 STEM_WEIGHT = 'denoiser.net.stem.weight'
+TERMINATION_PREFIX = 'termination_head.'
+"""state_dict keys of the termination head (termination_head.py), which add_termination loading may add."""
 
 
 def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: WorldModelConfig,
-               add_guide: bool = False) -> None:
+               add_guide: bool = False, add_termination: bool = False) -> list[str]:
     """Load the payload's weights into `model` after checking that the configs are compatible.
 
     add_guide: the checkpoint may lack the plan-warp guide that `model_config` has; its stem is
-    zero-padded on the new input channels (they follow the old ones, video_unet.VideoUNet)."""
+    zero-padded on the new input channels (they follow the old ones, video_unet.VideoUNet).
+    add_termination: the checkpoint may lack the termination head that `model_config` has; the
+    model's head keeps its weights. Returns the parts added this way ('plan-warp guide',
+    'termination head'), [] when the checkpoint had everything."""
     stored = payload['config']
     state = payload['state_dict']
     widen = add_guide and model_config.plan_warp and not stored.plan_warp
-    ignore = RUNTIME_KEYS | {k for k in _flatten(model_config.to_dict()) if k.startswith(GUIDE_KEYS)} if widen \
-        else RUNTIME_KEYS
+    new_head = add_termination and model_config.termination_head and not stored.termination_head
+    ignore = set(RUNTIME_KEYS)
+    if widen:
+        ignore |= {k for k in _flatten(model_config.to_dict()) if k.startswith(GUIDE_KEYS)}
+    if new_head:
+        ignore.add('termination_head')
     diffs = config_differences(stored.to_dict(), model_config.to_dict(), ignore=ignore)
     if diffs:
         raise CheckpointError(f'{path} is incompatible with this model (checkpoint vs model): ' + '; '.join(diffs))
@@ -146,7 +160,11 @@ def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: Wo
         if old.shape[1] < new.shape[1] and old.shape[0] == new.shape[0] and old.shape[2:] == new.shape[2:]:
             pad = old.new_zeros(old.shape[0], new.shape[1] - old.shape[1], *old.shape[2:])
             state = {**state, STEM_WEIGHT: torch.cat([old, pad], dim=1)}
+    if new_head:  # the fresh head's own tensors stand in for the absent ones
+        own = model.state_dict()
+        state = {**state, **{k: v for k, v in own.items() if k.startswith(TERMINATION_PREFIX) and k not in state}}
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise CheckpointError(f'{path}: weights do not fit the model: {e}') from e
+    return [name for name, added in (('plan-warp guide', widen), ('termination head', new_head)) if added]

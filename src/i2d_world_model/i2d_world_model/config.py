@@ -3,7 +3,8 @@
 Every dataclass validates itself on construction and converts to and from a plain dict (the form a
 checkpoint stores): `to_dict()` gives only ints, floats, strings, bools and lists;
 `from_dict()` rejects unknown and missing keys with a message that names them, except the keys a
-class lists in `ADDED_LATER` (fields added after checkpoints were written: absent = the default).
+class lists in `ADDED_LATER` (fields added after checkpoints were written: absent = the default,
+or the value in `ABSENT_AS` where the older checkpoints had something else than today's default).
 
 Three presets:
 - `tiny()`: 16x16 frames, about 43 k parameters, for the unit tests (seconds); the paper's
@@ -51,7 +52,10 @@ class _DictMixin:
         return out
 
     ADDED_LATER: tuple[str, ...] = ()
-    """Fields that an older stored dict may lack; they take their defaults."""
+    """Fields that an older stored dict may lack; they take their defaults (or their ABSENT_AS value)."""
+    ABSENT_AS: typing.ClassVar[dict[str, Any]] = {}
+    """Values of ADDED_LATER fields absent from an older stored dict, where that is not the default
+    (e.g. a head that did not exist then is absent, though new models have it by default)."""
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]):
@@ -73,6 +77,9 @@ class _DictMixin:
             elif typing.get_origin(t) is tuple and isinstance(v, (list, tuple)):
                 v = tuple(v)
             kwargs[name] = v
+        for name in set(cls.ADDED_LATER) - set(d):
+            if name in cls.ABSENT_AS:
+                kwargs[name] = cls.ABSENT_AS[name]
         return cls(**kwargs)
 
 
@@ -194,7 +201,7 @@ class RewardHeadConfig(_DictMixin):
 class LossConfig(_DictMixin):
     """Weights of L = L_diffusion + l1 * L_dynamics + l2 * L_structure + l3 * L_r."""
 
-    ADDED_LATER = ('context_dropout',)
+    ADDED_LATER = ('context_dropout', 'lambda_termination', 'termination_pos_weight')
 
     lambda_dynamics: float = 1.0
     """l1. L_dynamics is the Delta-weighted extra term, so l1 = 1 reproduces Vista's a = 1 + Delta_n^2 loss."""
@@ -202,14 +209,20 @@ class LossConfig(_DictMixin):
     """l2. Weight of the high-pass structure preservation term (Vista: 0.1)."""
     lambda_reward: float = 1.0
     """l3. Weight of the reward regression term 1/2 (r_hat - r)^2."""
+    lambda_termination: float = 1.0
+    """Weight of the termination head's binary cross-entropy (termination_head.py; not in the paper)."""
+    termination_pos_weight: float = 1.0
+    """BCE weight of the terminal steps against the others (torch's pos_weight): terminal steps are
+    rare (one per terminated episode); train_world_model sets it from the training set's ratio."""
     context_dropout: float = 0.0
     """Training only: probability that a clip's past context frames are all replaced by its current
     frame in the model's input, so that the ongoing motion cannot be read off the past and has to
     come from the trajectory (the targets are unchanged)."""
 
     def __post_init__(self) -> None:
-        _check(min(self.lambda_dynamics, self.lambda_structure, self.lambda_reward) >= 0,
+        _check(min(self.lambda_dynamics, self.lambda_structure, self.lambda_reward, self.lambda_termination) >= 0,
                'loss weights must be >= 0')
+        _check(self.termination_pos_weight > 0, 'loss.termination_pos_weight must be > 0')
         _check(0.0 <= self.context_dropout < 1.0, 'loss.context_dropout must lie in [0, 1)')
 
 
@@ -245,7 +258,8 @@ class PlanWarpConfig(_DictMixin):
 class WorldModelConfig(_DictMixin):
     """The whole world model: frame geometry, clip layout and the component configs."""
 
-    ADDED_LATER = ('plan_warp', 'warp')
+    ADDED_LATER = ('plan_warp', 'warp', 'termination_head')
+    ABSENT_AS = {'termination_head': False}  # checkpoints written before the head have none
 
     image_height: int = 64
     """Height of the camera frames (rgb8) in pixels."""
@@ -272,6 +286,10 @@ class WorldModelConfig(_DictMixin):
     plus its validity mask, as input channels (plan_warp.py; DiffDreamer only)."""
     warp: PlanWarpConfig = field(default_factory=PlanWarpConfig)
     """Camera geometry and heading model of the plan warp (used when plan_warp is on)."""
+    termination_head: bool = True
+    """Also predict, from the reward head's features, the probability that the episode terminates
+    (collision, off-road) at each future step (termination_head.py; DreamerV3's continue head, not
+    in the paper). Checkpoints written before it have none (False)."""
 
     def __post_init__(self) -> None:
         _check(self.past_frames >= 0, 'past_frames must be >= 0')

@@ -2,7 +2,8 @@
 
     ds = BagClipDataset('data/bags', past_frames=5, horizon=9, size=(64, 64))
     item = ds[i]   # {'frames': (P+1+H, 3, h, w) uint8, 'trajectory': (H, 2) float32,
-                   #  'rewards': (H,) float32}  -> DiffDreamer.loss after default collation
+                   #  'rewards': (H,) float32, 'terminations': (H,) float32 0/1}
+                   #  -> DiffDreamer.loss after default collation
 
 Alignment (NOTES.md section 5, at the policy-step spacing):
 - A policy step starts on a `plan_due` tick of `sim/status` (every `ticks_per_policy_step` ticks).
@@ -12,6 +13,11 @@ Alignment (NOTES.md section 5, at the policy-step spacing):
   up to and including the next plan_due tick: StepStatus.reward is the reward of the transition that
   led to its tick, so the ticks s+1 .. s+T (T = ticks_per_policy_step) hold the rewards earned while
   the action of tick s was driven. A policy step cut short by the episode's end sums the ticks it has.
+- Episode ends: the bridge never marks an episode's final tick plan_due, but publishes its frame
+  (before the final status). That tick gets a row of its own (`plan_due` False, no plan), flagged
+  `terminated` (collision, off-road) or `truncated` (route end, time limit) from its StepStatus, and
+  the last policy step before it (`ends_episode`) has the reward of its shortened window, ticks
+  s+1 .. the final tick: the same step SimPolicyEnv makes when an episode ends inside a policy step.
 - Its pose is the `odom` message with the tick's stamp (map -> base_link: x, y, yaw).
 - A clip at policy step t holds the frames of steps t-P .. t+H, its trajectory and the rewards of
   steps t .. t+H-1 (reward k led to future frame k). The trajectory (`trajectory=`) is either
@@ -21,7 +27,15 @@ Alignment (NOTES.md section 5, at the policy-step spacing):
   beyond a step or two the plan of step t is not what the future frames show). Every one of those
   steps lies in one episode (same `StepStatus.episode`, steps increasing from the episode's step
   0) and has its frame; step t has its plan (and steps t .. t+H their poses, for 'driven') and
-  its reward window is complete.
+  its reward window is complete. With `episode_ends=True` the last step of a clip may also be the
+  episode's shortened final step, so that frame t+H is the final tick's: the only clips in which
+  an episode ends (the termination head's positives), with the collision penalty in their last reward.
+- Terminations: `terminations[k]` = 1 where the row of future frame k is a terminated episode's
+  final tick, i.e. the episode terminated during future step k (only ever k = H, see above).
+- Episode starts (`pad_start=True`): clips may also start at steps t < P of an episode that was
+  recorded from its start (tick 0); the missing past frames repeat the episode's first frame, as
+  SimPolicyEnv's windows do at an episode's start. Without it an episode needs P+1+H steps to give
+  a clip at all, and the quickest collisions (test_traffic: 11-13 steps) never appear.
 
 Loading: each bag is decoded once into `<cache_dir>/<bag name>-<key>.npz` (plan_due frames uint8 at
 the recorded size, plans, poses, rewards, episode ids, ticks, stamps); the key hashes the bag's file sizes
@@ -48,20 +62,21 @@ from i2d_control.path_tracking import transform_path
 
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 IMAGE_TOPIC = 'camera/image_raw'
 STATUS_TOPIC = 'sim/status'
 PLAN_TOPIC = 'plan'
 ODOM_TOPIC = 'odom'
 TRAJECTORY_SOURCES = ('plan', 'driven')
 
-__all__ = ['BagClipDataset', 'BagSteps', 'bag_cache_key', 'decode_bag', 'driven_waypoints', 'find_bags',
-           'load_bag_steps', 'resize_frames']
+__all__ = ['BagClipDataset', 'BagSteps', 'bag_cache_key', 'clip_rows', 'decode_bag', 'driven_waypoints',
+           'episode_segments', 'find_bags', 'load_bag_steps', 'resize_frames', 'valid_clip_starts']
 
 
 @dataclass
 class BagSteps:
-    """The policy steps of one bag, in tick order (N = plan_due ticks found)."""
+    """The policy steps of one bag, in tick order (N = plan_due ticks found, plus every episode's final
+    tick, which is never plan_due)."""
 
     name: str
     """The bag's folder name."""
@@ -78,9 +93,19 @@ class BagSteps:
     has_pose: np.ndarray
     """(N,) bool: an odom message with the tick's stamp was recorded (bags without `odom`: all False)."""
     rewards: np.ndarray
-    """(N,) float32 reward of the policy step: sum of StepStatus.reward over ticks (s, next plan_due]."""
+    """(N,) float32 reward of the policy step: sum of StepStatus.reward over ticks (s, next plan_due],
+    or (s, the episode's final tick] where the episode ended first."""
     reward_complete: np.ndarray
     """(N,) bool: every tick of the reward window was recorded (the next plan_due tick was reached)."""
+    ends_episode: np.ndarray
+    """(N,) bool: the reward window ended at its episode's final tick (terminated or truncated):
+    the policy step during which the episode ended."""
+    plan_due: np.ndarray
+    """(N,) bool: the row is a plan_due tick (False: an episode's final tick)."""
+    terminated: np.ndarray
+    """(N,) bool: the row is the final tick of an episode that terminated (StepStatus.terminated)."""
+    truncated: np.ndarray
+    """(N,) bool: the row is the final tick of an episode that was truncated (StepStatus.truncated)."""
     episode: np.ndarray
     """(N,) int64 StepStatus.episode."""
     tick: np.ndarray
@@ -132,7 +157,8 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
     from rosbags.highlevel import AnyReader
 
     bag = Path(bag)
-    statuses: list[tuple[int, int, int, bool, float]] = []  # (stamp, episode, tick, plan_due, reward)
+    statuses: list[tuple[int, int, int, bool, float, bool, bool]] = []  # (stamp, episode, tick, plan_due,
+    #                                                                 reward, terminated, truncated)
     images: dict[int, np.ndarray] = {}
     plans: dict[int, np.ndarray] = {}
     poses: dict[int, tuple[float, float, float]] = {}
@@ -148,7 +174,8 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = _stamp_ns(msg.header)
             if topic == STATUS_TOPIC:
-                statuses.append((stamp, int(msg.episode), int(msg.step), bool(msg.plan_due), float(msg.reward)))
+                statuses.append((stamp, int(msg.episode), int(msg.step), bool(msg.plan_due), float(msg.reward),
+                                 bool(msg.terminated), bool(msg.truncated)))
             elif topic == IMAGE_TOPIC:
                 images[stamp] = _image_array(msg)
             elif topic == ODOM_TOPIC:
@@ -161,19 +188,22 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
     frame_shape = next(iter(images.values())).shape if images else (0, 0, 3)
     horizon = max((len(p) for p in plans.values()), default=0)
     rows = []
-    for i, (stamp, ep, tick, due, _r) in enumerate(statuses):
-        if not due:
+    for i, (stamp, ep, tick, due, _r, term, trunc) in enumerate(statuses):
+        if not (due or term or trunc):
             continue
         # reward window: ticks after this one, same episode, up to and including the next plan_due
-        total, complete = 0.0, False
-        for stamp2, ep2, tick2, due2, r2 in statuses[i + 1:]:
+        # (or the episode's final tick)
+        total, complete, ends = 0.0, False, False
+        for stamp2, ep2, tick2, due2, r2, term2, trunc2 in statuses[i + 1:]:
             if ep2 != ep or tick2 <= tick:
-                break  # episode boundary: the window is cut short
+                break  # episode boundary (final tick not recorded): the window is cut short
             total += r2
+            ends = term2 or trunc2
             if due2:
                 complete = True
+            if due2 or ends:
                 break
-        rows.append((stamp, ep, tick, total, complete))
+        rows.append((stamp, ep, tick, total, complete, ends, due, term, trunc))
     n = len(rows)
     out = BagSteps(
         name=bag.name,
@@ -181,6 +211,8 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
         plans=np.zeros((n, horizon, 2), np.float32), has_plan=np.zeros(n, bool),
         poses=np.zeros((n, 3), np.float64), has_pose=np.zeros(n, bool),
         rewards=np.array([r[3] for r in rows], np.float32), reward_complete=np.array([r[4] for r in rows], bool),
+        ends_episode=np.array([r[5] for r in rows], bool), plan_due=np.array([r[6] for r in rows], bool),
+        terminated=np.array([r[7] for r in rows], bool), truncated=np.array([r[8] for r in rows], bool),
         episode=np.array([r[1] for r in rows], np.int64), tick=np.array([r[2] for r in rows], np.int64),
         stamp=np.array([r[0] for r in rows], np.int64))
     for k, (stamp, *_rest) in enumerate(rows):
@@ -197,7 +229,7 @@ def decode_bag(bag: str | os.PathLike) -> BagSteps:
 
 
 _FIELDS = ('frames', 'has_frame', 'plans', 'has_plan', 'poses', 'has_pose', 'rewards', 'reward_complete',
-           'episode', 'tick', 'stamp')
+           'ends_episode', 'plan_due', 'terminated', 'truncated', 'episode', 'tick', 'stamp')
 
 
 def load_bag_steps(bag: str | os.PathLike, cache_dir: str | os.PathLike | None) -> tuple[BagSteps, bool]:
@@ -253,12 +285,17 @@ class BagClipDataset(Dataset):
         episodes: keep only clips whose (bag name, episode) is in this set (held-out splits).
         trajectory: 'plan' (the plan of step t) or 'driven' (the ego's recorded path over the
             horizon; needs `odom` in the bags, clips without every pose are skipped).
+        episode_ends: also the clips whose last step is an episode's shortened final step (their
+            last frame is the final tick's; the termination head's positives; module docstring).
+        pad_start: also the clips starting at an episode's first P steps, the past padded with the
+            episode's first frame (module docstring).
     """
 
     def __init__(self, bags: str | os.PathLike | Sequence[str | os.PathLike], past_frames: int = 5,
                  horizon: int = 9, size: tuple[int, int] | None = None,
                  cache_dir: str | os.PathLike | None = 'auto', stride: int = 1,
-                 episodes: set[tuple[str, int]] | None = None, trajectory: str = 'plan'):
+                 episodes: set[tuple[str, int]] | None = None, trajectory: str = 'plan',
+                 episode_ends: bool = False, pad_start: bool = False):
         if trajectory not in TRAJECTORY_SOURCES:
             raise ValueError(f'trajectory must be one of {TRAJECTORY_SOURCES}, got {trajectory!r}')
         self.trajectory_source = trajectory
@@ -272,6 +309,7 @@ class BagClipDataset(Dataset):
             if cache_dir == 'auto':
                 cache_dir = (bag_list[0].parent / '.wm_cache') if bag_list else None
         self.past_frames, self.horizon, self.size = past_frames, horizon, size
+        self.episode_ends, self.pad_start = bool(episode_ends), bool(pad_start)
         self.steps: list[BagSteps] = []
         self.skipped: list[str] = []
         self.cache_hits = 0
@@ -289,9 +327,11 @@ class BagClipDataset(Dataset):
                 self.skipped.append(str(bag))
                 continue
             self.steps.append(steps)
+        self._first = [episode_segments(s) for s in self.steps]  # per bag: each row's episode's first row
         self.index: list[tuple[int, int]] = []  # (bag, policy step t)
         for b, s in enumerate(self.steps):
-            for t in valid_clip_starts(s, past_frames, horizon, need_poses=trajectory == 'driven')[::stride]:
+            for t in valid_clip_starts(s, past_frames, horizon, need_poses=trajectory == 'driven',
+                                       episode_ends=self.episode_ends, pad_start=self.pad_start)[::stride]:
                 if episodes is None or (s.name, int(s.episode[t])) in episodes:
                     self.index.append((b, int(t)))
 
@@ -304,22 +344,25 @@ class BagClipDataset(Dataset):
 
     def clip(self, i: int) -> dict[str, np.ndarray]:
         """Numpy clip i with its provenance: frames (F, h, w, 3), trajectory (of the dataset's source),
-        plan, driven (None without poses), rewards, stamps, episode, bag."""
+        plan, driven (None without poses), rewards, terminations (H,) float32 0/1, stamps, episode, bag, t
+        (the index of its step t in the bag's BagSteps)."""
         b, t = self.index[i]
         s = self.steps[b]
         P, H = self.past_frames, self.horizon
-        sl = slice(t - P, t + H + 1)
+        sl = clip_rows(s, t, P, H, self._first[b]) if self.pad_start else slice(t - P, t + H + 1)
         driven = driven_waypoints(s.poses[t:t + H + 1]) if s.has_pose[t:t + H + 1].all() else None
         traj = driven if self.trajectory_source == 'driven' else s.plans[t]
         return {'frames': resize_frames(s.frames[sl], self.size), 'trajectory': traj, 'plan': s.plans[t],
-                'driven': driven, 'rewards': s.rewards[t:t + H], 'stamps': s.stamp[sl],
-                'episode': int(s.episode[t]), 'bag': s.name}
+                'driven': driven, 'rewards': s.rewards[t:t + H],
+                'terminations': s.terminated[t + 1:t + H + 1].astype(np.float32), 'stamps': s.stamp[sl],
+                'episode': int(s.episode[t]), 'bag': s.name, 't': t}
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         c = self.clip(i)
         return {'frames': torch.from_numpy(np.ascontiguousarray(c['frames'].transpose(0, 3, 1, 2))),
                 'trajectory': torch.from_numpy(c['trajectory'].copy()),
-                'rewards': torch.from_numpy(c['rewards'].copy())}
+                'rewards': torch.from_numpy(c['rewards'].copy()),
+                'terminations': torch.from_numpy(c['terminations'])}
 
 
 def driven_waypoints(poses: np.ndarray) -> np.ndarray:
@@ -327,18 +370,43 @@ def driven_waypoints(poses: np.ndarray) -> np.ndarray:
     return transform_path(poses[1:, :2], (0.0, 0.0, 0.0), poses[0]).astype(np.float32)  # odom frame -> base_link at t
 
 
-def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int, need_poses: bool = False) -> np.ndarray:
+def episode_segments(s: BagSteps) -> np.ndarray:
+    """(N,) int64: the row index where each row's episode starts in the bag (a new episode where the
+    episode id changes or the tick does not increase)."""
+    first = np.zeros(len(s), np.int64)
+    for j in range(1, len(s)):
+        same = s.episode[j] == s.episode[j - 1] and s.tick[j] > s.tick[j - 1]
+        first[j] = first[j - 1] if same else j
+    return first
+
+
+def clip_rows(s: BagSteps, t: int, past_frames: int, horizon: int, first: np.ndarray) -> np.ndarray:
+    """(P+1+H,) row indices of the clip at t, rows before its episode's first one replaced by that
+    one (the padded start; `first` from episode_segments)."""
+    return np.maximum(np.arange(t - past_frames, t + horizon + 1), first[t])
+
+
+def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int, need_poses: bool = False,
+                      episode_ends: bool = False, pad_start: bool = False) -> np.ndarray:
     """Policy steps t whose clip t-P .. t+H lies in one episode with every frame, plan_t and rewards
-    (and, with need_poses, the poses of t .. t+H)."""
+    (and, with need_poses, the poses of t .. t+H). episode_ends: the last step's reward window may
+    end at the episode's final tick instead of the next plan_due one. pad_start: t may be one of an
+    episode's first P steps (the past padded with its first frame), if its first row is tick 0."""
     P, H = past_frames, horizon
     n = len(s)
+    first = episode_segments(s)
     starts = []
-    for t in range(P, n - H):
-        sl = slice(t - P, t + H + 1)
-        ep, ticks = s.episode[sl], s.tick[sl]
-        if not (np.all(ep == ep[0]) and np.all(np.diff(ticks) > 0)):
+    for t in range(0 if pad_start else P, n - H):
+        rows = np.arange(t - P, t + H + 1)
+        if pad_start and t - P < first[t]:
+            if s.tick[first[t]] != 0:
+                continue  # the episode's start was not recorded: nothing to pad with
+            rows = clip_rows(s, t, P, H, first)
+        if rows[0] < 0 or not np.all(first[rows] == first[t]):
             continue  # crosses an episode boundary (or a reset inside one episode id)
-        if not (s.has_frame[sl].all() and s.has_plan[t] and s.reward_complete[t:t + H].all()):
+        sl = rows
+        last_ok = s.reward_complete[t + H - 1] or (episode_ends and s.ends_episode[t + H - 1])
+        if not (s.has_frame[sl].all() and s.has_plan[t] and s.reward_complete[t:t + H - 1].all() and last_ok):
             continue
         if need_poses and not s.has_pose[t:t + H + 1].all():
             continue

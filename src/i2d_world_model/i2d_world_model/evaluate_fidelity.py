@@ -32,6 +32,15 @@ sign (and with the wrong one; shift 0 counts as neither). Why this probe: with t
 futures drift apart by more than the search range and the periodic lane markings alias, so even
 the exact geometric warp scored 46-66 % correct from k = 4 on (study_plan_warp.py); with this one it scores 100 % at
 every step (data/heldout_explore, 24 clips).
+Termination head (`termination_head.py`; with `--bags` and a checkpoint that has one, or
+`--termination-only`): over EVERY clip of the held-out bags (stride 1, with the clips that end an
+episode and those that start one, dataset.py `episode_ends` / `pad_start`), the head's probability
+for the clip's last step k = H, on the RECORDED frames, against whether the episode terminated
+there: each recorded policy step from the H-th of its episode on is judged once, each terminated
+episode's last step is a positive. Precision, recall, specificity and balanced accuracy at
+`--threshold` (0.5), and the false terminations per 100 policy steps (what would cut imagined
+episodes short). Written to `termination_<model>.json` (with the missed and false-alarm steps)
+and stdout.
 No feature-space distance is computed (FID/FVD need hub weights; NOTES.md section 6).
 
 Outputs in --out: `fidelity.csv` (model, step, psnr_db, ssim, reward_abs_err, n_clips), `fidelity.png`,
@@ -44,6 +53,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -188,6 +198,58 @@ def load_clips(cfg, bags: str | None = None, clips: str | None = None, max_clips
         raise SystemExit(f'clips trajectory/rewards must be (N, {cfg.horizon}, 2)/(N, {cfg.horizon}), '
                          f'got {t.shape}/{r.shape}')
     return {'frames': f, 'trajectory': t, 'rewards': r}
+
+
+# ============================================================================== termination
+@torch.no_grad()
+def evaluate_termination(model, bags: str, trajectory: str = 'driven', batch: int = 32,
+                         threshold: float = 0.5) -> dict:
+    """The termination head on every held-out clip's last step (module docstring) -> counts and rates.
+
+    Returns classification_counts (tp, fp, fn, tn, precision, recall, specificity,
+    balanced_accuracy) plus 'false_terminations_per_100_steps', 'steps' (judged), 'terminated_episodes',
+    'threshold', and 'missed' / 'false_alarms': (bag, episode, step t of the clip) of the errors."""
+    from .dataset import BagClipDataset
+    from .termination_head import classification_counts
+
+    if getattr(model, 'termination_head', None) is None:
+        raise ValueError('the model has no termination head (a checkpoint written before it existed)')
+    cfg = model.config
+    ds = BagClipDataset(bags, past_frames=cfg.past_frames, horizon=cfg.horizon, size=(cfg.image_height, cfg.image_width),
+                        stride=1, trajectory=trajectory, episode_ends=True, pad_start=True)
+    if len(ds) == 0:
+        raise SystemExit(f'no clips in {bags} (skipped bags: {ds.skipped})')
+    probs, labels = [], []
+    was = model.training
+    model.eval()
+    for i in range(0, len(ds), batch):
+        items = [ds[j] for j in range(i, min(i + batch, len(ds)))]
+        clip = torch.stack([it['frames'] for it in items]).to(model.device)
+        traj = torch.stack([it['trajectory'] for it in items]).to(model.device)
+        _rewards, logits = model.heads(clip, traj)
+        probs.append(torch.sigmoid(logits[:, -1].float()).cpu())
+        labels.append(torch.stack([it['terminations'][-1] for it in items]))
+    model.train(was)
+    prob, label = torch.cat(probs), torch.cat(labels)
+    out = classification_counts(prob, label, threshold)
+    out['false_terminations_per_100_steps'] = 100.0 * out['fp'] / max(1, out['fp'] + out['tn'])
+    out.update(steps=len(ds), terminated_episodes=int(label.sum()), threshold=threshold, bags=len(ds.steps))
+
+    def where(mask: torch.Tensor) -> list[list]:
+        return [[ds.steps[ds.index[j][0]].name, int(ds.steps[ds.index[j][0]].episode[ds.index[j][1]]),
+                 int(ds.index[j][1]), round(float(prob[j]), 4)] for j in torch.nonzero(mask).flatten().tolist()]
+    pred = prob >= threshold
+    out['missed'] = where(~pred & (label > 0.5))
+    out['false_alarms'] = where(pred & (label < 0.5))
+    return out
+
+
+def format_termination(res: dict) -> str:
+    return (f"termination head on {res['steps']} held-out steps ({res['terminated_episodes']} terminated episodes, "
+            f"{res['bags']} bags), threshold {res['threshold']}: precision {res['precision']:.3f} recall "
+            f"{res['recall']:.3f} specificity {res['specificity']:.4f} balanced accuracy "
+            f"{res['balanced_accuracy']:.3f} (tp {res['tp']} fp {res['fp']} fn {res['fn']} tn {res['tn']}); "
+            f"{res['false_terminations_per_100_steps']:.2f} false terminations per 100 steps")
 
 
 # =============================================================================== evaluation
@@ -372,6 +434,9 @@ def main(argv=None) -> int:
                     help="leave out the 'plan_warp' reference (the current frame warped to the trajectory's poses)")
     ap.add_argument('--trajectory', choices=('driven', 'plan'), default='driven',
                     help="--bags: condition each clip on the path driven over its horizon (from odom) or the plan of its step t")
+    ap.add_argument('--termination-only', action='store_true',
+                    help='--bags: evaluate only the termination head of --checkpoint (no imagination, no references)')
+    ap.add_argument('--threshold', type=float, default=0.5, help='termination probability that ends an episode')
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -397,6 +462,16 @@ def main(argv=None) -> int:
         for _name, m in models:
             set_edm(m, n_sampling_steps=args.steps)
     cfg = models[0][1].config
+    if args.termination_only:
+        if not args.bags:
+            ap.error('--termination-only needs --bags')
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for name, m in models:
+            res = evaluate_termination(m, args.bags, args.trajectory, threshold=args.threshold)
+            (out / f'termination_{name}.json').write_text(json.dumps(res, indent=1))
+            print(f'{name}: {format_termination(res)}')
+        return 0
     for name, m in models[1:]:
         mc = m.config
         if (mc.context_frames, mc.horizon, mc.frame_shape) != (cfg.context_frames, cfg.horizon, cfg.frame_shape):
@@ -439,6 +514,12 @@ def main(argv=None) -> int:
           f'{cfg.image_width}x{cfg.image_height}; shift = left future vs right future (+ = correct)')
     print(format_table(fid, ctl))
     print(f'wrote {out / "fidelity.csv"}, {out / "controllability.csv"}, case_*.png')
+    if args.bags:
+        for name, m in models:
+            if getattr(m, 'termination_head', None) is not None:
+                res = evaluate_termination(m, args.bags, args.trajectory, threshold=args.threshold)
+                (out / f'termination_{name}.json').write_text(json.dumps(res, indent=1))
+                print(f'{name}: {format_termination(res)}')
     return 0
 
 

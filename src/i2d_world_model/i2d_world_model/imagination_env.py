@@ -10,8 +10,10 @@ slide into the rolling window of the P+1 most recent frames, and the reward is t
 predicted rewards. The other H - stride imagined frames are discarded (they stay in `info`).
 
 Works with any world model that has `config` (context_frames, horizon) and
-`imagine(context, trajectory, seed, n_steps) -> {'frames', 'rewards'}`: DiffDreamer and the
-autoregressive baseline. The PPO code cannot tell it from a simulator wrapper with the same calls.
+`imagine(context, trajectory, seed, n_steps) -> {'frames', 'rewards'[, 'terminations']}`:
+DiffDreamer and the autoregressive baseline. The DPA's trainer talks to it through
+`imagination_policy_env.ImaginationPolicyEnv`, which puts the trainer's `PolicyEnv` protocol (bins,
+termination flags, automatic resets from recorded contexts) in front of it.
 """
 
 from __future__ import annotations
@@ -79,7 +81,8 @@ class ImaginationEnv:
             window: (N, P+1, 3, h, w) uint8, the P+1 most recent frames after advancing.
             reward: (N,) float32, sum of the predicted rewards of the advanced steps.
             info: {'frames': (N, H, 3, h, w) all imagined frames, 'rewards': (N, H),
-                   't': policy steps since reset, 'truncated': bool}.
+                   't': policy steps since reset, 'truncated': bool[, 'terminations': (N, H) the
+                   termination head's probabilities, where the model has one]}.
         """
         if self.window is None:
             raise RuntimeError('call reset() before step()')
@@ -90,4 +93,6 @@ class ImaginationEnv:
         self.t += self.stride
         truncated = self.episode_length is not None and self.t >= self.episode_length
         info = {'frames': frames, 'rewards': rewards, 't': self.t, 'truncated': truncated}
+        if out.get('terminations') is not None:
+            info['terminations'] = out['terminations']
         return self.window.clone(), reward, info

@@ -23,6 +23,9 @@ loss weight of the clip's sigma, one per sample. All means are over every elemen
   L_structure = mean[w (HP(x_hat) - HP(x))^2].
 - L_r = 1/2 mean[(r_hat - r)^2] over the batch and the H steps (per-step 1/2||r_hat_t - r_t||^2,
   averaged, so l3 does not depend on H).
+- Not in the paper: L_term, the termination head's binary cross-entropy over the batch and the H
+  steps with the terminal steps weighted by cfg.termination_pos_weight (termination_head.py), added
+  with cfg.lambda_termination.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import torch.nn.functional as F
 
 from .config import LossConfig
 from .edm import loss_weight
+from .termination_head import termination_loss
 
 
 def _w(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -100,9 +104,25 @@ def reward_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return 0.5 * ((pred - target) ** 2).mean()
 
 
+def head_terms(reward_pred: torch.Tensor | None = None, reward_target: torch.Tensor | None = None,
+               termination_logits: torch.Tensor | None = None, termination_target: torch.Tensor | None = None,
+               *, cfg: LossConfig, device=None) -> tuple[torch.Tensor, dict[str, float]]:
+    """The heads' part of L_M, l3 L_r + l_term L_term (a term is 0 where its pair is None), and
+    logs {'loss', 'diffusion', 'dynamics', 'structure', 'reward', 'termination'} with the frame
+    terms 0: what `WorldModelBase.head_loss` trains on its own."""
+    zero = torch.zeros((), device=device)
+    l_r = reward_loss(reward_pred, reward_target) if reward_pred is not None else zero
+    l_t = (termination_loss(termination_logits, termination_target, cfg.termination_pos_weight)
+           if termination_logits is not None else zero)
+    loss = cfg.lambda_reward * l_r + cfg.lambda_termination * l_t
+    return loss, {'loss': loss.item(), 'diffusion': 0.0, 'dynamics': 0.0, 'structure': 0.0,
+                  'reward': l_r.item(), 'termination': l_t.item()}
+
+
 def world_model_loss(denoised: torch.Tensor, target: torch.Tensor, sigma: torch.Tensor, n_context: int,
                      reward_pred: torch.Tensor | None, reward_target: torch.Tensor | None,
-                     cfg: LossConfig, sigma_data: float) -> tuple[torch.Tensor, dict[str, float]]:
+                     cfg: LossConfig, sigma_data: float, termination_logits: torch.Tensor | None = None,
+                     termination_target: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """L_M and its logged terms.
 
     Args:
@@ -112,9 +132,10 @@ def world_model_loss(denoised: torch.Tensor, target: torch.Tensor, sigma: torch.
         n_context: P+1; these leading frames are masked out of every term.
         reward_pred, reward_target: (B, H) or both None (then L_r = 0).
         cfg: the lambdas; sigma_data: for the EDM loss weight.
+        termination_logits, termination_target: (B, H) or both None (then L_term = 0).
     Returns:
-        (loss, logs) with logs = {'loss', 'diffusion', 'dynamics', 'structure', 'reward'} as floats
-        (the unweighted terms, and the weighted total).
+        (loss, logs) with logs = {'loss', 'diffusion', 'dynamics', 'structure', 'reward', 'termination'}
+        as floats (the unweighted terms, and the weighted total).
     """
     x_hat = denoised[:, n_context:]
     x = target[:, n_context:]
@@ -122,11 +143,8 @@ def world_model_loss(denoised: torch.Tensor, target: torch.Tensor, sigma: torch.
     l_diff = diffusion_loss(x_hat, x, w)
     l_dyn = dynamics_loss(x_hat, x, w)
     l_struct = structure_loss(x_hat, x, w)
-    if reward_pred is not None:
-        l_r = reward_loss(reward_pred, reward_target)
-    else:
-        l_r = torch.zeros((), device=x.device)
-    loss = l_diff + cfg.lambda_dynamics * l_dyn + cfg.lambda_structure * l_struct + cfg.lambda_reward * l_r
-    logs = {'loss': loss.item(), 'diffusion': l_diff.item(), 'dynamics': l_dyn.item(),
-            'structure': l_struct.item(), 'reward': l_r.item()}
+    l_heads, logs = head_terms(reward_pred, reward_target, termination_logits, termination_target, cfg=cfg,
+                               device=x.device)
+    loss = l_diff + cfg.lambda_dynamics * l_dyn + cfg.lambda_structure * l_struct + l_heads
+    logs.update(loss=loss.item(), diffusion=l_diff.item(), dynamics=l_dyn.item(), structure=l_struct.item())
     return loss, logs

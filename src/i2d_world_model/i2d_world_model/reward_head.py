@@ -109,7 +109,16 @@ class RewardHead(nn.Module):
                              f'({windows.shape[0]}, {self.state_dim}) (config.reward.state_dim)')
         return s.to(clip.device).view(b, self.horizon, -1)
 
-    def forward(self, clip: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+    def inputs(self, clip: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        """(B, H, state_dim + 2): [s_hat, a] of each future step, what the MLP (and the termination
+        head, termination_head.py) reads."""
         s = self.states(clip)  # (B, H, S)
         a = actions_from_trajectory(trajectory.to(s.dtype))  # (B, H, 2)
-        return self.mlp(torch.cat([s, a], dim=-1)).squeeze(-1)  # (B, H)
+        return torch.cat([s, a], dim=-1)
+
+    def predict(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, H, state_dim + 2) inputs -> (B, H) rewards."""
+        return self.mlp(features).squeeze(-1)
+
+    def forward(self, clip: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        return self.predict(self.inputs(clip, trajectory))  # (B, H)

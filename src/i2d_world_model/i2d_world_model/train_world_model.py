@@ -4,8 +4,12 @@
     python -m i2d_world_model.train_world_model --bags data/bags --out runs/wm/default --resume
     torchrun --nproc_per_node 2 -m i2d_world_model.train_world_model --bags data/bags --preset tiny --out ...
 
-Data: `dataset.BagClipDataset` (policy-step clips, per-bag .npz cache). Held-out split by episode
+Data: `dataset.BagClipDataset` (policy-step clips, per-bag .npz cache), with the clips that end
+with an episode's last step (`--episode-ends`) and those that start at an episode's first steps
+(`--pad-start`): the termination head's positives. Held-out split by episode
 (`--val-episodes`: the last N (bag, episode) pairs in sorted order) or by bag (`--val-bags`).
+`--heads-only` trains the reward and termination heads alone (no denoiser call), e.g.
+`--init-from OLD.pt --heads-only` to give a model trained before the termination head existed one.
 
 Writes into --out (rank 0 only):
     log.csv             one row per --log-every steps: step, epoch, time, lr, clips/s and every loss term
@@ -44,6 +48,7 @@ from torch.utils.data import DataLoader, Sampler
 from . import config as C
 from .dataset import TRAJECTORY_SOURCES, BagClipDataset
 from .autoregressive import AutoregressiveWorldModel
+from .termination_head import balanced_pos_weight
 from .world_model import DiffDreamer, WorldModelBase
 
 MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel}
@@ -124,6 +129,18 @@ class Args:
     trajectory: str = 'driven'
     """What a clip is conditioned on: 'plan' (the plan of its step t) or 'driven' (the ego's recorded
     path over the horizon, from odom; dataset.py)."""
+    episode_ends: bool = True
+    """Also train on the clips whose last step is an episode's last (shortened) step: the only clips
+    in which an episode ends (the termination head's positives, the collision penalty's rewards)."""
+    pad_start: bool = True
+    """Also train on the clips that start at an episode's first P steps, the past padded with its
+    first frame as SimPolicyEnv pads its windows (the quickest collisions need it)."""
+    termination_pos_weight: float = -1.0
+    """BCE weight of the terminal steps (loss.termination_pos_weight); < 0 = the training set's ratio
+    of other steps to terminal ones (both classes weigh the same)."""
+    heads_only: bool = False
+    """Train only the reward and termination heads (and the fallback state encoder they share) on the
+    recorded frames; the denoiser is neither called nor changed."""
 
 
 def parse_args(argv=None) -> Args:
@@ -161,14 +178,16 @@ def parse_args(argv=None) -> Args:
 
 
 class LossModule(nn.Module):
-    """forward(batch) = model.loss(batch), so that DistributedDataParallel's hooks see the call."""
+    """forward(batch) = model.loss(batch) (heads_only: model.head_loss(batch)), so that
+    DistributedDataParallel's hooks see the call."""
 
-    def __init__(self, model: WorldModelBase):
+    def __init__(self, model: WorldModelBase, heads_only: bool = False):
         super().__init__()
         self.model = model
+        self.heads_only = heads_only
 
     def forward(self, batch):
-        return self.model.loss(batch)
+        return self.model.head_loss(batch) if self.heads_only else self.model.loss(batch)
 
 
 def plot_log(csv_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
@@ -179,7 +198,7 @@ def plot_log(csv_path: str | os.PathLike, png_path: str | os.PathLike) -> None:
 
     with open(csv_path) as f:
         rows = list(csv.DictReader(f))
-    terms = ['loss', 'diffusion', 'dynamics', 'structure', 'reward']
+    terms = ['loss', 'diffusion', 'dynamics', 'structure', 'reward', 'termination']
     fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))
     for ax, term in zip(axes, terms):
         positive = False
@@ -268,7 +287,8 @@ def set_rng_state(st: dict) -> None:
 def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagClipDataset, BagClipDataset, dict]:
     """(train, held-out, description): held out by bag (--val-bags) or by the last N episodes."""
     common = dict(past_frames=cfg.past_frames, horizon=cfg.horizon, size=(cfg.frame_shape[1], cfg.frame_shape[2]),
-                  cache_dir=cache_dir, stride=args.stride, trajectory=args.trajectory)
+                  cache_dir=cache_dir, stride=args.stride, trajectory=args.trajectory,
+                  episode_ends=args.episode_ends, pad_start=args.pad_start)
     full = BagClipDataset(args.bags, **common)
     keys = full.episode_keys()
     if not keys:
@@ -287,9 +307,15 @@ def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagCl
     val = BagClipDataset(args.bags, episodes=val_keys, **common)
     info = {'bags': len(full.steps), 'skipped_bags': full.skipped, 'episodes': len(keys), 'clips': len(full),
             'train_clips': len(train), 'val_clips': len(val),
+            'train_terminal_steps': terminal_steps(train), 'val_terminal_steps': terminal_steps(val),
             'val_episodes': [list(k) for k in sorted(val_keys)],
             'val_is_train': not (set(keys) - val_keys) or val_keys == set(keys)}
     return train, val, info
+
+
+def terminal_steps(ds: BagClipDataset) -> int:
+    """(clip, future step) pairs of the dataset whose episode terminated in that step."""
+    return int(sum(ds.steps[b].terminated[t + 1:t + ds.horizon + 1].sum() for b, t in ds.index))
 
 
 def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Path, seed: int = 0) -> None:
@@ -327,8 +353,10 @@ def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Pat
 
 
 @torch.no_grad()
-def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int) -> dict[str, float]:
-    """Mean loss terms over the first `batches` held-out batches, with fixed noise (comparable over time)."""
+def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int,
+             heads_only: bool = False) -> dict[str, float]:
+    """Mean loss terms over the first `batches` held-out batches, with fixed noise (comparable over
+    time); heads_only: the heads' terms only (model.head_loss)."""
     sums: dict[str, float] = {}
     n = 0
     was = model.training
@@ -338,7 +366,7 @@ def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int)
         for i, batch in enumerate(loader):
             if i >= batches:
                 break
-            _, logs = model.loss(batch)
+            _, logs = model.head_loss(batch) if heads_only else model.loss(batch)
             for k, v in logs.items():
                 sums[k] = sums.get(k, 0.0) + v
             n += 1
@@ -409,11 +437,27 @@ def _train(args: Args, stop_request) -> int:
         + (' (held-out = train: only one episode)' if info['val_is_train'] else ''))
     if len(train) == 0:
         raise SystemExit('train_world_model: no training clips')
+    n_terminal, n_pairs = info['train_terminal_steps'], len(train) * cfg.horizon
+    if cfg.termination_head:
+        if not n_terminal:
+            say('WARNING: no episode terminates in the training clips: the termination head sees no positives '
+                '(record episodes that end in collisions, keep --episode-ends and --pad-start on)')
+        weight = args.termination_pos_weight if args.termination_pos_weight > 0 else \
+            balanced_pos_weight(n_terminal, n_pairs)
+        cfg = _override(cfg, '--termination-pos-weight', 'loss', termination_pos_weight=weight)
+        say(f'termination head: {n_terminal} terminal of {n_pairs} training steps, pos_weight {weight:.1f}')
 
     torch.manual_seed(args.seed)  # same init on every rank (DDP also broadcasts rank 0's)
     model = MODELS[args.model](cfg).to(device)
     n_params = sum(p.numel() for p in model.parameters())
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    if args.heads_only:
+        head_params = {id(p) for m in (model.reward_head, model.termination_head) if m is not None
+                       for p in m.parameters()}
+        for p in model.parameters():
+            p.requires_grad_(id(p) in head_params)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=args.lr, weight_decay=args.weight_decay)
+    fresh_termination_head = True
     step, epoch, epoch_pos = 0, 0, 0
     state_path, model_path = out / 'train_state.pt', out / 'model.pt'
     if args.resume:
@@ -421,10 +465,14 @@ def _train(args: Args, stop_request) -> int:
             raise SystemExit(f'train_world_model: --resume but {state_path} does not exist')
         st = torch.load(state_path, map_location=device, weights_only=True)
         saved = st.get('args', {})
-        for key in ('model', 'preset'):
+        for key in ('model', 'preset', 'heads_only'):
             if saved.get(key, getattr(Args, key)) != getattr(args, key):
                 raise SystemExit(f'train_world_model: {state_path} was trained with --{key} {saved.get(key)!r}, '
                                  f'not {getattr(args, key)!r}')
+        if model.termination_head is not None and not any(k.startswith('termination_head.') for k in st['model']):
+            raise SystemExit(f'train_world_model: {state_path} was written before the termination head existed; '
+                             f'continue from its weights with --init-from {model_path} (a new optimizer, the head '
+                             'starting fresh) instead of --resume')
         try:
             model.load_state_dict(st['model'])
         except RuntimeError as exc:  # e.g. the preset's plan_warp changed since, or --plan-warp differs
@@ -437,10 +485,12 @@ def _train(args: Args, stop_request) -> int:
     elif args.init_from:
         from .checkpoint import CheckpointError
         try:
-            model.load_weights(args.init_from, map_location=device, add_guide=True)
+            model.load_weights(args.init_from, map_location=device, add_guide=True, add_termination=True)
         except (CheckpointError, OSError) as exc:
             raise SystemExit(f'train_world_model: --init-from: {exc}') from exc
-        say(f'weights initialised from {args.init_from}')
+        added = model.parts_added_on_load
+        fresh_termination_head = 'termination head' in added
+        say(f'weights initialised from {args.init_from}' + (f' (new: {", ".join(added)})' if added else ''))
         torch.manual_seed(args.seed + 1000 * rank)
     else:
         if args.reward_bias_init:
@@ -450,7 +500,12 @@ def _train(args: Args, stop_request) -> int:
                 last.bias.fill_(r_mean)
             say(f'reward head bias initialised to the mean training reward {r_mean:.3f}')
         torch.manual_seed(args.seed + 1000 * rank)  # different noise per rank
-    net: nn.Module = LossModule(model)
+    if not args.resume and fresh_termination_head and model.termination_head is not None and 0 < n_terminal < n_pairs:
+        # the logit a constant prediction would settle at under the weighted loss: log(w p / (1 - p))
+        p_term = n_terminal / n_pairs
+        with torch.no_grad():
+            model.termination_head.output_bias.fill_(math.log(cfg.loss.termination_pos_weight * p_term / (1 - p_term)))
+    net: nn.Module = LossModule(model, heads_only=args.heads_only)
     if world > 1:
         net = nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if dev_type == 'cuda' else None)
 
@@ -464,8 +519,9 @@ def _train(args: Args, stop_request) -> int:
     if is_main:
         (out / 'args.json').write_text(json.dumps(dataclasses.asdict(args), indent=1))
         (out / 'data.json').write_text(json.dumps(info, indent=1))
-    say(f'preset {args.preset}: {n_params / 1e6:.2f} M parameters, device {device}, world size {world}, '
-        f'batch {args.batch_size} x {world}')
+    say(f'preset {args.preset}: {n_params / 1e6:.2f} M parameters'
+        + (f' ({sum(p.numel() for p in trainable) / 1e6:.3f} M trained: --heads-only)' if args.heads_only else '')
+        + f', device {device}, world size {world}, batch {args.batch_size} x {world}')
 
     tb = None
     if is_main:
@@ -477,8 +533,8 @@ def _train(args: Args, stop_request) -> int:
     csv_path = out / 'log.csv'
     csv_file = writer = None
     fields = ['step', 'epoch', 'time_s', 'lr', 'clips_per_s', 'data_s', 'step_s', 'loss', 'diffusion', 'dynamics',
-              'structure', 'reward', 'sigma', 'grad_norm', 'val_loss', 'val_diffusion', 'val_dynamics',
-              'val_structure', 'val_reward']
+              'structure', 'reward', 'termination', 'sigma', 'grad_norm', 'val_loss', 'val_diffusion', 'val_dynamics',
+              'val_structure', 'val_reward', 'val_termination']
     if is_main:
         new = not (args.resume and csv_path.exists())
         csv_file = open(csv_path, 'w' if new else 'a', newline='')
@@ -496,7 +552,7 @@ def _train(args: Args, stop_request) -> int:
             atomic_torch_save({'model': model.state_dict(), 'optimizer': opt.state_dict(), 'step': step,
                                'epoch': epoch, 'epoch_pos': epoch_pos, 'rng': rngs, 'args': dataclasses.asdict(args),
                                'config': cfg.to_dict()}, state_path)
-            model.save(model_path, extra={'step': step, 'preset': args.preset})
+            model.save(model_path, extra={'step': step, 'preset': args.preset, 'trajectory': args.trajectory})
 
     t_start = time.monotonic()
     start_step = step
@@ -515,7 +571,7 @@ def _train(args: Args, stop_request) -> int:
             loss, logs = net(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            gn = nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip if args.grad_clip > 0 else float('inf'))
+            gn = nn.utils.clip_grad_norm_(trainable, args.grad_clip if args.grad_clip > 0 else float('inf'))
             opt.step()
             step += 1
             epoch_pos += 1
@@ -541,11 +597,11 @@ def _train(args: Args, stop_request) -> int:
                 row = {'step': step, 'epoch': epoch, 'time_s': round(elapsed, 2), 'lr': lr, 'clips_per_s': round(cps, 2),
                        'data_s': round(data_s, 4), 'step_s': round(step_s, 4), 'grad_norm': float(gn), **logs}
                 say(f"step {step} loss {logs['loss']:.4f} (diff {logs['diffusion']:.4f} dyn {logs['dynamics']:.4f} "
-                    f"struct {logs['structure']:.4f} rew {logs['reward']:.3f}) {cps:.1f} clips/s "
+                    f"struct {logs['structure']:.4f} rew {logs['reward']:.3f} term {logs['termination']:.3f}) {cps:.1f} clips/s "
                     f"(data {window_data / max(dt, 1e-9) * 100:.0f}%) ETA {eta / 60:.1f} min")
                 window_clips, window_t0, window_data = 0, time.monotonic(), 0.0
             if is_main and (step % args.eval_every == 0 or done):
-                v = validate(model, val_loader, args.val_batches, args.seed)
+                v = validate(model, val_loader, args.val_batches, args.seed, heads_only=args.heads_only)
                 row = row or {'step': step, 'epoch': epoch, 'time_s': round(elapsed, 2), 'lr': lr}
                 row.update({f'val_{k}': x for k, x in v.items() if f'val_{k}' in fields})
                 sample_picture(model, val, args.samples, out / 'samples' / f'step_{step:06d}.png', seed=args.seed)

@@ -2,9 +2,11 @@
 
     model = DiffDreamer(config.default(), state_encoder=None)
     loss, logs = model.loss({'frames': (B, P+1+H, 3, h, w) uint8,
-                             'trajectory': (B, H, 2) float, 'rewards': (B, H) float})
+                             'trajectory': (B, H, 2) float, 'rewards': (B, H) float,
+                             'terminations': (B, H) 0/1})        # rewards, terminations optional
     out = model.imagine(context (B, P+1, 3, h, w) uint8, trajectory (B, H, 2), seed=0)
-    out['frames'] (B, H, 3, h, w) uint8, out['rewards'] (B, H) float32
+    out['frames'] (B, H, 3, h, w) uint8, out['rewards'] (B, H) float32,
+    out['terminations'] (B, H) float32 probabilities (only with a termination head)
     model.save(path); DiffDreamer.load(path)
 
 One clip of P+1+H frames is denoised at once (all H futures together, no one-step rollout): the
@@ -13,7 +15,8 @@ current frame is concatenated on channels to every frame, and the trajectory's F
 steers every frame through adaptive GroupNorm (video_unet.py). With `config.plan_warp` each future
 frame also gets the current frame warped to the trajectory's camera pose there, and its mask, as
 input channels (plan_warp.py). EDM preconditioning and the few-step sampler are in edm.py, the
-loss terms in losses.py, the reward head in reward_head.py.
+loss terms in losses.py, the reward head in reward_head.py, the termination head (not in the
+paper; `config.termination_head`, absent from checkpoints written before it) in termination_head.py.
 
 Pixel space, decided by measurement (`python -m i2d_world_model.bench`; torch 2.13 CPU, 2 threads
 of this project's shared 2-core Xeon; other jobs shared the cores, so the figures are the min over
@@ -58,9 +61,10 @@ from . import checkpoint as ckpt
 from .config import WorldModelConfig, default
 from .edm import Denoiser, sample, sample_training_sigma
 from .fourier import TrajectoryEmbedding
-from .losses import world_model_loss
+from .losses import head_terms, world_model_loss
 from .plan_warp import GUIDE_CHANNELS, PlanWarp
 from .reward_head import RewardHead, StateEncoder
+from .termination_head import TerminationHead
 from .video_unet import VideoUNet
 
 
@@ -106,6 +110,58 @@ class WorldModelBase(nn.Module):
         self.reward_head = RewardHead(self.config, state_encoder)
         cfg = self.config
         self.warp = PlanWarp(cfg.warp, cfg.image_height, cfg.image_width) if cfg.plan_warp else None
+        self.termination_head: TerminationHead | None = None  # built last by the subclass (_add_termination_head)
+
+    def _add_termination_head(self) -> None:
+        """Build the termination head (config.termination_head) after every other module, so that a
+        seeded init of the rest is the one it was before the head existed."""
+        self.termination_head = TerminationHead(self.config) if self.config.termination_head else None
+
+    # ------------------------------------------------------------------------------------ heads
+    def heads(self, clip: torch.Tensor, trajectory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(rewards (B, H), termination logits (B, H) or None) of a clip (B, P+1+H, 3, h, w) uint8
+        and its trajectory; both heads read the same features (RewardHead.inputs), computed once."""
+        x = self.reward_head.inputs(clip, trajectory)
+        logits = self.termination_head(x) if self.termination_head is not None else None
+        return self.reward_head.predict(x), logits
+
+    def _head_targets(self, frames: torch.Tensor, traj: torch.Tensor, batch: dict[str, Any]) -> dict[str, Any]:
+        """world_model_loss's head arguments for a batch: predictions on the recorded frames (the
+        heads are trained on what was recorded) for the targets the batch has ('rewards',
+        'terminations'; without a termination head its targets are ignored)."""
+        b = frames.shape[0]
+        want_r = batch.get('rewards') is not None
+        want_t = batch.get('terminations') is not None and self.termination_head is not None
+        out: dict[str, Any] = {}
+        if not (want_r or want_t):
+            return out
+        r_pred, logits = self.heads(frames, traj)
+        if want_r:
+            out.update(reward_pred=r_pred, reward_target=self._rewards(batch['rewards'], b))
+        if want_t:
+            out.update(termination_logits=logits, termination_target=self._terminations(batch['terminations'], b))
+        return out
+
+    def head_loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Only the heads' terms of L_M (reward, termination) on a training batch, no denoiser call:
+        to train or fine-tune the heads alone (train_world_model --heads-only). Same logs as `loss`
+        (the frame terms 0)."""
+        cfg = self.config
+        frames = self._frames(batch['frames'], cfg.clip_frames, "batch['frames']")
+        traj = self._trajectory(batch['trajectory'], frames.shape[0])
+        return head_terms(**self._head_targets(frames, traj, batch), cfg=cfg.loss, device=frames.device)
+
+    def imagined(self, clip: torch.Tensor, traj: torch.Tensor, return_clip: bool = False) -> dict[str, torch.Tensor]:
+        """`imagine`'s answer for a sampled clip (B, P+1+H, 3, h, w) uint8: its future frames and the
+        heads' predictions on them."""
+        with eval_mode(self):
+            rewards, logits = self.heads(clip, traj)
+        out = {'frames': clip[:, self.config.context_frames:], 'rewards': rewards.float()}
+        if logits is not None:
+            out['terminations'] = torch.sigmoid(logits.float())
+        if return_clip:
+            out['clip'] = clip
+        return out
 
     @property
     def guide_channels(self) -> int:
@@ -159,6 +215,14 @@ class WorldModelBase(nn.Module):
             raise ValueError(f'rewards must have shape ({batch}, {self.config.horizon}), got {tuple(r.shape)}')
         return r
 
+    def _terminations(self, terminations, batch: int) -> torch.Tensor:
+        t = torch.as_tensor(terminations).to(device=self.device, dtype=torch.float32)
+        if tuple(t.shape) != (batch, self.config.horizon):
+            raise ValueError(f'terminations must have shape ({batch}, {self.config.horizon}), got {tuple(t.shape)}')
+        if not bool(((t == 0) | (t == 1)).all()):
+            raise ValueError('terminations must be 0 or 1')
+        return t
+
     # --------------------------------------------------------------------------------- sampling
     def denoise_fn(self, current: torch.Tensor, traj_emb: torch.Tensor, guidance_scale: float | None = None,
                    guide: torch.Tensor | None = None):
@@ -191,12 +255,15 @@ class WorldModelBase(nn.Module):
         return ckpt.save_checkpoint(path, self, self.kind, self.config,
                                     self.reward_head.external_encoder is not None, extra)
 
-    def load_weights(self, path: str | os.PathLike, map_location=None, add_guide: bool = False) -> dict[str, Any]:
+    def load_weights(self, path: str | os.PathLike, map_location=None, add_guide: bool = False,
+                     add_termination: bool = False) -> dict[str, Any]:
         """Load a checkpoint into this model; CheckpointError if incompatible. Returns its 'extra'.
-        add_guide: also from a checkpoint without this model's plan-warp guide (checkpoint.load_state)."""
+        add_guide / add_termination: also from a checkpoint without this model's plan-warp guide /
+        termination head (checkpoint.load_state); `self.parts_added_on_load` names what was added."""
         payload = ckpt.read_checkpoint(path, self.kind, map_location or self.device)
         ckpt.check_encoder(path, payload, self.reward_head.external_encoder is not None)
-        ckpt.load_state(self, path, payload, self.config, add_guide=add_guide)
+        self.parts_added_on_load = ckpt.load_state(self, path, payload, self.config, add_guide=add_guide,
+                                                   add_termination=add_termination)
         return payload.get('extra', {})
 
     @classmethod
@@ -221,6 +288,7 @@ class DiffDreamer(WorldModelBase):
         net = VideoUNet(cfg.unet, n_frames=cfg.clip_frames, horizon=cfg.horizon, traj_dim=cfg.trajectory.embed_dim,
                         guide_channels=self.guide_channels)
         self.denoiser = Denoiser(net, cfg.edm)
+        self._add_termination_head()
 
     def guide(self, current: torch.Tensor, trajectory: torch.Tensor,
               keep: torch.Tensor | None = None) -> torch.Tensor | None:
@@ -233,7 +301,9 @@ class DiffDreamer(WorldModelBase):
         """L_M on a training batch.
 
         batch: 'frames' (B, P+1+H, 3, h, w) uint8 (context then recorded future),
-               'trajectory' (B, H, 2) the trajectory that was driven, 'rewards' (B, H) (optional).
+               'trajectory' (B, H, 2) the trajectory that was driven, 'rewards' (B, H) (optional),
+               'terminations' (B, H) 1 where the episode terminated in that step (optional; used
+               with a termination head).
         Returns (loss, logs) as losses.world_model_loss, plus logs['sigma'] (mean training sigma).
         """
         cfg = self.config
@@ -253,11 +323,10 @@ class DiffDreamer(WorldModelBase):
         keep = self.traj_embed.sample_keep(b, x.device)  # trajectory dropout, shared by embedding and guide
         emb = self.traj_embed(traj, keep=keep)
         denoised = self.denoiser(x_noisy, sig, x[:, n_ctx - 1], emb, self.guide(x[:, n_ctx - 1], traj, keep))
-        r_pred = r_true = None
-        if batch.get('rewards') is not None:
-            r_true = self._rewards(batch['rewards'], b)
-            r_pred = self.reward_head(frames, traj)  # trained on the recorded frames
-        loss, logs = world_model_loss(denoised, x, sigma, n_ctx, r_pred, r_true, cfg.loss, cfg.edm.sigma_data)
+        heads = self._head_targets(frames, traj, batch)  # trained on the recorded frames
+        loss, logs = world_model_loss(denoised, x, sigma, n_ctx, heads.get('reward_pred'), heads.get('reward_target'),
+                                      cfg.loss, cfg.edm.sigma_data, heads.get('termination_logits'),
+                                      heads.get('termination_target'))
         logs['sigma'] = sigma.mean().item()
         return loss, logs
 
@@ -273,7 +342,9 @@ class DiffDreamer(WorldModelBase):
             n_steps, sampler: override config.edm.n_sampling_steps / config.edm.sampler.
             return_clip: also return 'clip' (B, P+1+H, 3, h, w) uint8, the context as the sampler kept it.
         Returns:
-            {'frames': (B, H, 3, h, w) uint8, 'rewards': (B, H) float32[, 'clip']}
+            {'frames': (B, H, 3, h, w) uint8, 'rewards': (B, H) float32[, 'terminations'][, 'clip']}:
+            'terminations' (B, H) float32, the probability that the episode terminates in each step
+            (given that it had not before), only with a termination head.
         """
         cfg = self.config
         ctx = self._frames(context, cfg.context_frames, 'context')
@@ -284,8 +355,4 @@ class DiffDreamer(WorldModelBase):
             emb = self.traj_embed(traj)
             fn = self.denoise_fn(x_ctx[:, -1], emb, guide=self.guide(x_ctx[:, -1], traj))
             clip = frames_to_uint8(sample(fn, x_ctx, cfg.horizon, cfg.edm, gen, n_steps, sampler))
-            rewards = self.reward_head(clip, traj).float()
-        out = {'frames': clip[:, cfg.context_frames:], 'rewards': rewards}
-        if return_clip:
-            out['clip'] = clip
-        return out
+        return self.imagined(clip, traj, return_clip)
