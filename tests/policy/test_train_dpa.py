@@ -197,3 +197,20 @@ def test_auxiliary_label_loss_run_logs_it_and_resumes_exactly(tmp_path, capsys):
     with pytest.raises(SystemExit):   # a usage error: the label loss shapes an encoder that must train
         resolve_config([*small, '--run.out_dir', str(tmp_path / 'x'), '--encoder.freeze', 'all'])
     assert 'aux_label_coef' in capsys.readouterr().err
+
+
+def test_train_in_a_given_env_is_the_same_loop(tmp_path):
+    """train(make_env=...): PPO in any PolicyEnv (the imagination's, in Algorithm 1). Handing it
+    the simulator env it would build itself gives the same run; a wrong frame size is refused."""
+    from i2d_policy.policy_env import SimPolicyEnv
+    own, given = tmp_path / 'own', tmp_path / 'given'
+    train(resolve_config(tiny_args(own))[0])
+    cfg = resolve_config(tiny_args(given))[0]
+    train(cfg, make_env=lambda n, p, space, rank: SimPolicyEnv(n, config=cfg.env, context_length=p,
+                                                               action_space=space, rank=rank, split='train'))
+    assert rows(given) == rows(own) and digest(given) == digest(own)
+
+    class Wrong:
+        obs_shape = (3, 3, 16, 16)
+    with pytest.raises(ValueError, match='observations'):
+        train(resolve_config(tiny_args(tmp_path / 'wrong'))[0], make_env=lambda *a: Wrong())

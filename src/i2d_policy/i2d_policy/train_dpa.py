@@ -60,7 +60,7 @@ import time
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -788,12 +788,18 @@ def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tens
 
 
 # ----------------------------------------------------------------------------- training
-def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
+def train(cfg: TrainConfig, stop_request: Any = None,
+          make_env: Callable[[int, int, Any, int], PolicyEnv] | None = None) -> dict[str, Any]:
     """Run (or resume) a training run; returns a summary (rank 0's view).
 
     ``stop_request``: an object whose ``requested`` turns true to stop (``GracefulStop``): the run
     ends after the current iteration with a checkpoint (continue with ``run.resume``), without the
-    after-training evaluation."""
+    after-training evaluation.
+    ``make_env``: builds the environment PPO trains in, ``(n_envs, context_length, action_space,
+    rank) -> PolicyEnv`` (e.g. the world model's imagination); None: :class:`SimPolicyEnv` over
+    ``cfg.env`` on the training split. Its observations must have the actor's frame size and P;
+    ``get_state`` / ``set_state`` make a resumed run continue exactly. Encoder warm-up and the
+    before / after evaluations always run in the simulator."""
     cfg.check()
     run = cfg.run
     torch.set_num_threads(max(1, run.threads))
@@ -822,8 +828,17 @@ def train(cfg: TrainConfig, stop_request: Any = None) -> dict[str, Any]:
             freeze(actor.encoder, cfg.encoder.freeze)
         actor.load(resume_path)
         actor.eval()
-    env = SimPolicyEnv(run.n_envs, config=cfg.env, context_length=cfg.actor.encoder.context_length,
-                       action_space=actor.action_space, rank=ddp.rank, split='train')
+    p_ctx = cfg.actor.encoder.context_length
+    if make_env is None:
+        env = SimPolicyEnv(run.n_envs, config=cfg.env, context_length=p_ctx,
+                           action_space=actor.action_space, rank=ddp.rank, split='train')
+    else:
+        env = make_env(run.n_envs, p_ctx, actor.action_space, ddp.rank)
+        want = (p_ctx + 1, 3, *cfg.actor.encoder.image_size)
+        if tuple(env.obs_shape) != want:
+            raise ValueError(f'the training env gives observations {tuple(env.obs_shape)}, the actor takes {want}')
+        if cfg.ppo.aux_label_coef > 0 and not hasattr(env, 'driving_state'):
+            raise ValueError('ppo.aux_label_coef > 0 needs an env with driving_state() (the simulator\'s labels)')
     generators = {'rollout': torch.Generator(device=device).manual_seed(run.seed * 7919 + ddp.rank),
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
     eval_ref: dict[str, float] = {}
