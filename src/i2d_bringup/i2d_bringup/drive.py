@@ -12,6 +12,8 @@ the script exits non-zero; Ctrl-C shuts everything down cleanly.
     drive --planner rule --scenario noon_curves  # the privileged rule-based planner
     drive --checkpoint runs/dpa/demo/checkpoint.pt --scenario test_traffic
     drive --random-init                         # wiring smoke test: an untrained actor
+    drive --checkpoint ckpt.pt --eta 1 --episode-seeds 0 2 4 6 --max-policy-steps 200 --record bag
+                                                # a budget of online steps (how train_i2d collects)
 
 With ``--planner dpa`` the bridge's camera is set to the frame size the checkpoint was trained
 on (``--camera-size`` overrides it; a mismatch then fails at the planner's start).
@@ -58,6 +60,18 @@ def checkpoint_image_size(path: Path) -> tuple[int, int]:
     h, w = DiffusionPolicyActor.checkpoint_image_size(path)
     return w, h
 
+
+DEFAULT_TICKS_PER_POLICY_STEP = 10
+"""The bridge's default ticks per policy step (``i2d_sim_bridge.driving_env.EnvConfig``, which takes
+seconds to import; tests/bringup/test_train_i2d.py checks that the two agree)."""
+
+
+def policy_steps(ticks: int, ticks_per_policy_step: int) -> int:
+    """Policy steps (plans) of an episode that ended after ``ticks`` ticks: one on every
+    ``plan_due`` tick 0, T, 2T, ... before the final tick (the bridge never plans on it)."""
+    return max(1, -(-int(ticks) // int(ticks_per_policy_step)))
+
+
 DEFAULT_RECORD_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status',
                          'sim/traffic', 'plan', 'cmd')
 
@@ -100,16 +114,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
     p.add_argument('--camera-size', type=int, nargs=2, metavar=('W', 'H'), default=None)
-    p.add_argument('--ticks-per-policy-step', type=int, default=None)
+    p.add_argument('--ticks-per-policy-step', type=int, default=None,
+                   help=f'simulation ticks per policy step (default: the bridge\'s, {DEFAULT_TICKS_PER_POLICY_STEP})')
+    p.add_argument('--max-policy-steps', type=int, default=0, metavar='N',
+                   help='start no further episode once N policy steps (plans) were driven in all; the '
+                        'episode that reaches N runs to its end (0 = no limit; a budget of online steps)')
     p.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (default: a free one)')
     p.add_argument('--run-dir', type=Path, default=None, help='logs and metrics (default runs/drive-<time>)')
-    p.add_argument('--connect-timeout', type=float, default=30.0, help='s to wait for the graph')
+    p.add_argument('--connect-timeout', type=float, default=120.0,
+                   help='s to wait for the graph (returns as soon as it is connected; node start-up, torch import included, is slow on a busy machine)')
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode at most')
     p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
     p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
     args = p.parse_args(argv)
     if args.episode_seeds:
         args.episodes = len(args.episode_seeds)
+    if args.max_policy_steps < 0:
+        p.error(f'--max-policy-steps must be >= 0, got {args.max_policy_steps}')
     if args.planner != 'dpa' and (args.checkpoint is not None or args.random_init or args.eta is not None):
         p.error('--checkpoint, --random-init and --eta apply to --planner dpa only')
     if args.planner != 'rule' and args.explore != 0.0:
@@ -242,6 +263,8 @@ def main(argv=None) -> int:
     client = DriveClient(stack)
     code = 0
     results = []
+    tpps = args.ticks_per_policy_step or DEFAULT_TICKS_PER_POLICY_STEP
+    driven_steps = 0
     try:
         t0 = time.monotonic()
         client.wait_connected(expected_subscriptions(args), args.connect_timeout)
@@ -256,6 +279,11 @@ def main(argv=None) -> int:
                   f'({result.steps} ticks in {result.wall_time:.1f} s, '
                   f'{result.sim_time / max(result.wall_time, 1e-9):.1f}x real time, '
                   f'lockstep timeouts {result.lockstep_timeouts})', flush=True)
+            driven_steps += policy_steps(result.steps, tpps)
+            if 0 < args.max_policy_steps <= driven_steps and i + 1 < args.episodes:
+                print(f'drive: {driven_steps} policy steps driven (--max-policy-steps {args.max_policy_steps}): '
+                      f'no further episode', flush=True)
+                break
     except (KeyboardInterrupt, ExternalShutdownException):
         # Ctrl-C: rclpy's signal handler shuts the context down, so a spin raises
         # ExternalShutdownException rather than KeyboardInterrupt; both are a normal stop.
@@ -288,6 +316,7 @@ def main(argv=None) -> int:
                                       for k, v in summary.items()))
         (run_dir / 'metrics.json').write_text(json.dumps(
             {'summary': summary, 'episodes': [r.as_dict() for r in results],
+             'ticks_per_policy_step': tpps, 'policy_steps': driven_steps,
              'args': {k: str(v) for k, v in vars(args).items()}}, indent=2))
         if not args.no_plot:
             try:
