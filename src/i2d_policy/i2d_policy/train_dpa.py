@@ -266,8 +266,11 @@ class TrainConfig:
         """The demo's DPA with its state encoder trained end to end by PPO: 64 x 64 frames, P = 3
         (4 frames, as a model-free CNN baseline sees them), the small convolutional backbone
         (conv_backbone.py) instead of the frozen pretrained EfficientNet, minibatches of whole env
-        steps (the encoder runs once per env step), on the day_straight + test_traffic mix.
-        docs/dpa_training.md: what it changes, measured at equal online steps."""
+        steps (the encoder runs once per env step), on the day_straight + test_traffic mix; the
+        value loss's pull on the shared encoder cut to 0.005, the auxiliary driving-state loss on
+        s_t (weight 1) and PPO's clip at 0.2, the three changes that made it learn.
+        docs/dpa_training.md (sections 1-6): each change, measured at equal online steps. The runs
+        before 2026-12-17 14:40 used value_coef 0.5, aux_label_coef 0, clip_ratio 0.1."""
         cfg = cls.demo()
         size = 64
         cfg.actor = dataclasses.replace(cfg.actor, encoder=StateEncoderConfig(
@@ -275,7 +278,8 @@ class TrainConfig:
             mlp_hidden=(128, 64), dropout=0.0, backbone_type='conv',
             conv=ConvBackboneConfig(channels=(32, 64, 64), features=256)))
         cfg.env = SimEnvConfig.with_camera(size, size, scenarios=('day_straight', 'test_traffic'))
-        cfg.ppo = dataclasses.replace(cfg.ppo, minibatch_by='env_step', minibatch_size=320)
+        cfg.ppo = dataclasses.replace(cfg.ppo, minibatch_by='env_step', minibatch_size=320, value_coef=0.005,
+                                      aux_label_coef=1.0, clip_ratio=0.2)
         cfg.encoder = EncoderTrainingConfig(calibrate_bn=False, pretrain=False, freeze='none')
         cfg.run = dataclasses.replace(cfg.run, iterations=400, out_dir='runs/dpa/e2e', eval_episodes=0,
                                       actor_every_steps=10240)
