@@ -14,7 +14,7 @@ setup(
     zip_safe=True,
     maintainer='imagine-to-drive developers',
     maintainer_email='dev@imagine-to-drive.invalid',
-    description='Entry scripts that start and wire the stack (launch is not available), the topic tool standing in for the ros2 CLI, and benchmarks.',
+    description='Entry scripts that start and wire the stack (launch is not available), the topic tool standing in for the ros2 CLI, Algorithm 1 (train_i2d), and benchmarks.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
@@ -24,6 +24,8 @@ setup(
             'evaluate = i2d_policy.evaluate:main',
             'train_dpa = i2d_policy.train_dpa:main',
             'train_sb3 = i2d_policy.sb3_baselines:main',
+            # Algorithm 1: collection through the graph, DiffDreamer, the DPA in imagination (docs/algorithm1.md)
+            'train_i2d = i2d_bringup.train_i2d:main',
         ],
     },
 )

@@ -32,6 +32,20 @@ def test_shapes_and_api():
     assert torch.allclose(enc(f), s)
 
 
+def test_smallest_frames_per_backbone():
+    """The conv backbone takes the tiny world model's 16 x 16 frames; the EfficientNet needs 32."""
+    from i2d_policy.conv_backbone import ConvBackboneConfig
+
+    enc = StateEncoder(tiny_encoder_config(image_size=(16, 16), backbone_type='conv',
+                                           conv=ConvBackboneConfig(channels=(8, 16, 16), features=32))).eval()
+    with torch.no_grad():
+        assert enc(frames(2, 3, size=16)).shape == (2, 32)
+    with pytest.raises(ValueError, match=">= 32 for the 'efficientnet' backbone"):
+        tiny_encoder_config(image_size=(16, 16))
+    with pytest.raises(ValueError, match=">= 16 for the 'conv' backbone"):
+        tiny_encoder_config(image_size=(8, 8), backbone_type='conv')
+
+
 def test_uint8_and_float_inputs_agree():
     enc = StateEncoder(tiny_encoder_config()).eval()
     f = frames(1, 3)

@@ -4,7 +4,7 @@ The paper's state encoder runs EfficientNet-B0 on every frame, pretrained (ViNT'
 weights exist here, and on a 2-core CPU backpropagating PPO's loss through an EfficientNet on
 every minibatch costs ~50 s per iteration (docs/dpa_training.md). This backbone is the three
 convolutions of the DQN "Nature" network (Mnih et al. 2015, as stable-baselines3's ``NatureCNN``:
-8x8 stride 4, 4x4 stride 2, 3x3 stride 1, ReLU) with padding so that frames of 32 x 32 and up
+8x8 stride 4, 4x4 stride 2, 3x3 stride 1, ReLU) with padding so that frames of 16 x 16 and up
 work, and a linear layer to ``features``: ~7 M multiply-adds per 64 x 64 frame, so the state
 encoder can learn from the reward as a model-free CNN policy's encoder does.
 """
@@ -35,7 +35,7 @@ class ConvBackboneConfig:
 
 
 class ConvBackbone(nn.Module):
-    """(N, 3, H, W) normalised frames -> (N, features); H and W >= 32 (multiples of 8 waste nothing)."""
+    """(N, 3, H, W) normalised frames -> (N, features); H and W >= 16 (multiples of 8 waste nothing)."""
 
     def __init__(self, cfg: ConvBackboneConfig, image_size: tuple[int, int]) -> None:
         super().__init__()

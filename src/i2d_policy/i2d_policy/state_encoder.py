@@ -39,6 +39,9 @@ PIXEL_STD = (0.229, 0.224, 0.225)
 #: Names accepted by :meth:`StateEncoder.parts` (and by ``encoder_pretraining.freeze``).
 ENCODER_PARTS = ('backbone', 'backbone+transformer', 'all')
 BACKBONE_TYPES = ('efficientnet', 'conv')
+#: Smallest frame side each backbone takes: the EfficientNet downsamples by 32; the padded
+#: Nature-DQN convolutions still leave a 2 x 2 map at 16 x 16 (the tiny world model's frames).
+MIN_IMAGE_SIZE = {'efficientnet': 32, 'conv': 16}
 
 
 @dataclass
@@ -46,7 +49,8 @@ class StateEncoderConfig:
     """Architecture of the state encoder (defaults: the paper's values, NOTES.md frame size)."""
 
     image_size: tuple[int, int] = (64, 64)
-    """(height, width) of the camera frames; checked on input (the network itself takes any size >= 32)."""
+    """(height, width) of the camera frames; checked on input (at least 32 for the EfficientNet, 16 for
+    the 'conv' backbone: MIN_IMAGE_SIZE)."""
     context_length: int = 5
     """P, the number of past frames; the encoder sees P + 1 frames (past and current)."""
     d_model: int = 512
@@ -89,8 +93,10 @@ class StateEncoderConfig:
             raise ValueError(f'backbone_type must be one of {BACKBONE_TYPES}, got {self.backbone_type!r}')
         self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
         self.mlp_hidden = tuple(int(v) for v in self.mlp_hidden)
-        if len(self.image_size) != 2 or min(self.image_size) < 32:
-            raise ValueError(f'image_size must be (height, width) >= 32, got {self.image_size}')
+        least = MIN_IMAGE_SIZE[self.backbone_type]
+        if len(self.image_size) != 2 or min(self.image_size) < least:
+            raise ValueError(f'image_size must be (height, width) >= {least} for the {self.backbone_type!r} '
+                             f'backbone, got {self.image_size}')
         if self.context_length < 0:
             raise ValueError(f'context_length must be >= 0, got {self.context_length}')
         if self.d_model % self.n_heads:
@@ -209,7 +215,7 @@ def frame_to_chw(frame: Any) -> torch.Tensor:
     """One frame or a batch of frames -> torch (N, 3, H, W), dtype kept (uint8 stays uint8).
 
     Accepts (H, W, 3) / (N, H, W, 3) camera layout (numpy or torch) and (3, H, W) / (N, 3, H, W)
-    channel-first layout. Camera images are at least 32 pixels each side, so the layout is never
+    channel-first layout. Camera images are at least 16 pixels each side, so the layout is never
     ambiguous.
     """
     x = torch.from_numpy(np.ascontiguousarray(frame)) if isinstance(frame, np.ndarray) else frame

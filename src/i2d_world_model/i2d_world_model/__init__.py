@@ -5,11 +5,13 @@ ROS-free core (torch in, torch out; imported by the node and the training code):
     fourier.py           NeRF-style Fourier embedding of the (H, 2) trajectory
     video_unet.py        the denoiser network (per-frame ResBlocks + temporal layers, AdaGN conditioning)
     edm.py               EDM preconditioning (Denoiser), training noise, few-step Euler/Heun sampler
-    losses.py            L_diffusion, L_dynamics, L_structure (Vista), L_r, world_model_loss
+    losses.py            L_diffusion, L_dynamics, L_structure (Vista), L_r, L_term, world_model_loss
     reward_head.py       r_hat = MLP(s_hat, a) over the state encoder's windows
+    termination_head.py  p_hat = sigmoid(MLP(s_hat)): does the episode terminate in a step (not in the paper)
     world_model.py       DiffDreamer: loss(batch), imagine(context, trajectory, seed), save/load
     autoregressive.py    one-step autoregressive baseline with the same interface
     imagination_env.py   gym-like batched reset()/step() over a world model, for PPO
+    imagination_policy_env.py  the DPA trainer's PolicyEnv protocol over imagination (ImaginationPolicyEnv)
     checkpoint.py        atomic save, weights_only load, compatibility checks
     bench.py             `python -m i2d_world_model.bench`: parameters, latency, train-step cost
 """

@@ -38,8 +38,10 @@ episode and those that start one, dataset.py `episode_ends` / `pad_start`), the 
 for the clip's last step k = H, on the RECORDED frames, against whether the episode terminated
 there: each recorded policy step from the H-th of its episode on is judged once, each terminated
 episode's last step is a positive. Precision, recall, specificity and balanced accuracy at
-`--threshold` (0.5), and the false terminations per 100 policy steps (what would cut imagined
-episodes short). Written to `termination_<model>.json` (with the missed and false-alarm steps)
+`--threshold` (0.5) on the head's sigmoid as trained (balanced by its BCE pos_weight w), and the
+false terminations per 100 policy steps (what would cut imagined episodes short); the same under
+'calibrated' for the probability at the data's class frequencies (odds / w,
+`termination_head.calibrated_probability`) at the same threshold. Written to `termination_<model>.json` (with the missed and false-alarm steps)
 and stdout.
 No feature-space distance is computed (FID/FVD need hub weights; NOTES.md section 6).
 
@@ -210,7 +212,7 @@ def evaluate_termination(model, bags: str, trajectory: str = 'driven', batch: in
     balanced_accuracy) plus 'false_terminations_per_100_steps', 'steps' (judged), 'terminated_episodes',
     'threshold', and 'missed' / 'false_alarms': (bag, episode, step t of the clip) of the errors."""
     from .dataset import BagClipDataset
-    from .termination_head import classification_counts
+    from .termination_head import calibrated_probability, classification_counts
 
     if getattr(model, 'termination_head', None) is None:
         raise ValueError('the model has no termination head (a checkpoint written before it existed)')
@@ -233,7 +235,11 @@ def evaluate_termination(model, bags: str, trajectory: str = 'driven', batch: in
     prob, label = torch.cat(probs), torch.cat(labels)
     out = classification_counts(prob, label, threshold)
     out['false_terminations_per_100_steps'] = 100.0 * out['fp'] / max(1, out['fp'] + out['tn'])
-    out.update(steps=len(ds), terminated_episodes=int(label.sum()), threshold=threshold, bags=len(ds.steps))
+    w = cfg.loss.termination_pos_weight
+    cal = classification_counts(calibrated_probability(prob, w), label, threshold)
+    cal['false_terminations_per_100_steps'] = 100.0 * cal['fp'] / max(1, cal['fp'] + cal['tn'])
+    out.update(steps=len(ds), terminated_episodes=int(label.sum()), threshold=threshold, bags=len(ds.steps),
+               pos_weight=w, calibrated=cal)
 
     def where(mask: torch.Tensor) -> list[list]:
         return [[ds.steps[ds.index[j][0]].name, int(ds.steps[ds.index[j][0]].episode[ds.index[j][1]]),
@@ -245,11 +251,13 @@ def evaluate_termination(model, bags: str, trajectory: str = 'driven', batch: in
 
 
 def format_termination(res: dict) -> str:
+    def line(r: dict) -> str:
+        return (f"precision {r['precision']:.3f} recall {r['recall']:.3f} specificity {r['specificity']:.4f} "
+                f"balanced accuracy {r['balanced_accuracy']:.3f} (tp {r['tp']} fp {r['fp']} fn {r['fn']} tn {r['tn']}); "
+                f"{r['false_terminations_per_100_steps']:.2f} false terminations per 100 steps")
     return (f"termination head on {res['steps']} held-out steps ({res['terminated_episodes']} terminated episodes, "
-            f"{res['bags']} bags), threshold {res['threshold']}: precision {res['precision']:.3f} recall "
-            f"{res['recall']:.3f} specificity {res['specificity']:.4f} balanced accuracy "
-            f"{res['balanced_accuracy']:.3f} (tp {res['tp']} fp {res['fp']} fn {res['fn']} tn {res['tn']}); "
-            f"{res['false_terminations_per_100_steps']:.2f} false terminations per 100 steps")
+            f"{res['bags']} bags), threshold {res['threshold']}: {line(res)}\n"
+            f"  calibrated (odds / pos_weight {res['pos_weight']:.1f}): {line(res['calibrated'])}")
 
 
 # =============================================================================== evaluation

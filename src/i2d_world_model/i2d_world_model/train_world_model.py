@@ -136,7 +136,7 @@ class Args:
     """Also train on the clips that start at an episode's first P steps, the past padded with its
     first frame as SimPolicyEnv pads its windows (the quickest collisions need it)."""
     termination_pos_weight: float = -1.0
-    """BCE weight of the terminal steps (loss.termination_pos_weight); < 0 = the training set's ratio
+    """BCE weight of the terminal steps (loss.termination_pos_weight); <= 0 = the training set's ratio
     of other steps to terminal ones (both classes weigh the same)."""
     heads_only: bool = False
     """Train only the reward and termination heads (and the fallback state encoder they share) on the

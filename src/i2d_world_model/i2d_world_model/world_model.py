@@ -120,9 +120,11 @@ class WorldModelBase(nn.Module):
     # ------------------------------------------------------------------------------------ heads
     def heads(self, clip: torch.Tensor, trajectory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(rewards (B, H), termination logits (B, H) or None) of a clip (B, P+1+H, 3, h, w) uint8
-        and its trajectory; both heads read the same features (RewardHead.inputs), computed once."""
+        and its trajectory; both heads read the same features (RewardHead.inputs, computed once):
+        the reward head the states and the actions, the termination head the states only
+        (termination_head.py says why)."""
         x = self.reward_head.inputs(clip, trajectory)
-        logits = self.termination_head(x) if self.termination_head is not None else None
+        logits = self.termination_head(x[..., :-2]) if self.termination_head is not None else None
         return self.reward_head.predict(x), logits
 
     def _head_targets(self, frames: torch.Tensor, traj: torch.Tensor, batch: dict[str, Any]) -> dict[str, Any]:
