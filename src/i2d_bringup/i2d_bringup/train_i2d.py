@@ -73,6 +73,7 @@ from typing import Any, Callable
 
 from i2d_common.atomic import atomic_write
 from i2d_policy.train_dpa import TrainConfig
+from i2d_policy.train_dpa import _leaf_fields as _dpa_leaf_fields, _scalar_parser  # one CLI for both trainers
 
 STATE_NAME, CONFIG_NAME, PROGRESS_NAME = 'state.json', 'config.json', 'progress.log'
 CURVE_CSV, CURVE_PNG = 'curve.csv', 'curve.png'
@@ -484,35 +485,8 @@ def _module_field_docs(module: str) -> dict[str, dict[str, str]]:
 
 def _leaf_fields(cls: type, prefix: str = '') -> list[tuple[str, Any, str]]:
     """(dotted name, type, help) of every non-dataclass field of a dataclass tree (the same flags as
-    train_dpa's for its TrainConfig part)."""
-    out = []
-    hints = typing.get_type_hints(cls)
-    docs = _module_field_docs(cls.__module__).get(cls.__name__, {})
-    for f in dataclasses.fields(cls):
-        kind, name = hints[f.name], f'{prefix}{f.name}'
-        if dataclasses.is_dataclass(kind):
-            out += _leaf_fields(kind, name + '.')
-        else:
-            out.append((name, kind, docs.get(f.name, '')))
-    return out
-
-
-def _parse_bool(text: str) -> bool:
-    low = text.lower()
-    if low in ('1', 'true', 'yes', 'on'):
-        return True
-    if low in ('0', 'false', 'no', 'off'):
-        return False
-    raise argparse.ArgumentTypeError(f'expected a boolean, got {text!r}')
-
-
-def _scalar_parser(kind: Any):
-    """argparse ``type`` for int / float / str / bool and their Optional forms ('none' -> None)."""
-    args = typing.get_args(kind)
-    if type(None) in args:
-        base = _scalar_parser(next(a for a in args if a is not type(None)))
-        return lambda text: None if text.lower() == 'none' else base(text)
-    return {bool: _parse_bool, int: int, float: float, str: str}.get(kind, str)
+    train_dpa's for its TrainConfig part; the help read from each class's module)."""
+    return _dpa_leaf_fields(cls, prefix, lambda c: _module_field_docs(c.__module__).get(c.__name__, {}))
 
 
 def _deep_update(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -306,16 +306,18 @@ def _field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def _leaf_fields(cls: type, prefix: str = '') -> list[tuple[str, Any, str]]:
-    """(dotted name, type, help) of every non-dataclass field of a dataclass tree."""
+def _leaf_fields(cls: type, prefix: str = '',
+                 field_docs: Callable[[type], dict[str, str]] | None = None) -> list[tuple[str, Any, str]]:
+    """(dotted name, type, help) of every non-dataclass field of a dataclass tree; ``field_docs``
+    gives a class's {field: docstring} (default: read from the class's own source)."""
     out = []
     hints = typing.get_type_hints(cls)
-    docs = _field_docs(cls)
+    docs = (field_docs or _field_docs)(cls)
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
         name = f'{prefix}{f.name}'
         if dataclasses.is_dataclass(kind):
-            out += _leaf_fields(kind, name + '.')
+            out += _leaf_fields(kind, name + '.', field_docs)
         else:
             out.append((name, kind, docs.get(f.name, '')))
     return out
