@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import logging
 
 import numpy as np
 import pytest
@@ -169,6 +168,18 @@ def test_a_checkpoint_from_before_the_head_loads_without_it(tmp_path, tiny_cfg, 
     assert fresh.parts_added_on_load == ['termination head']
     assert all(torch.equal(v, fresh.termination_head.state_dict()[k]) for k, v in head.items())
     assert torch.equal(fresh.denoiser.net.stem.weight, old.denoiser.net.stem.weight)
+    # the first version of the head also read the step's action: refused, or replaced on request
+    first = tmp_path / 'first.pt'
+    DiffDreamer(tiny_cfg).save(first)
+    payload = torch.load(first, weights_only=True)
+    w = payload['state_dict']['termination_head.mlp.0.weight']
+    payload['state_dict']['termination_head.mlp.0.weight'] = torch.cat([w, w[:, :2]], dim=1)
+    torch.save(payload, first)
+    with pytest.raises(CheckpointError, match='first version of the termination head'):
+        DiffDreamer.load(first)
+    again = DiffDreamer(tiny_cfg)
+    again.load_weights(first, add_termination=True)
+    assert again.parts_added_on_load == ['termination head']
 
 
 def test_evaluate_termination_counts_every_held_out_step(bag, tmp_path, capsys):

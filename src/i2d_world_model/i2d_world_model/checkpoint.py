@@ -132,6 +132,14 @@ GUIDE_KEYS = ('plan_warp', 'warp.')
 STEM_WEIGHT = 'denoiser.net.stem.weight'
 TERMINATION_PREFIX = 'termination_head.'
 """state_dict keys of the termination head (termination_head.py), which add_termination loading may add."""
+TERMINATION_FIRST_LAYER = TERMINATION_PREFIX + 'mlp.0.weight'
+
+
+def _first_version_head(state: dict[str, Any], config: WorldModelConfig) -> bool:
+    """The checkpoint's termination head is the first version, which also read the step's
+    (Delta X, Delta Y) (state_dim + 2 inputs; dropped for a measured leak, termination_head.py)."""
+    w = state.get(TERMINATION_FIRST_LAYER)
+    return w is not None and w.dim() == 2 and w.shape[1] == config.reward.state_dim + 2
 
 
 def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: WorldModelConfig,
@@ -146,7 +154,14 @@ def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: Wo
     stored = payload['config']
     state = payload['state_dict']
     widen = add_guide and model_config.plan_warp and not stored.plan_warp
-    new_head = add_termination and model_config.termination_head and not stored.termination_head
+    first_version = stored.termination_head and _first_version_head(state, stored)
+    if first_version and not add_termination:
+        raise CheckpointError(f'{path} has the first version of the termination head, which also read the '
+                              "step's action (a leak, termination_head.py); give it a new one: train_world_model "
+                              f'--init-from {path} --heads-only (or load_weights(..., add_termination=True))')
+    if first_version:  # dropped: the model's fresh head stands in, as for a checkpoint without one
+        state = {k: v for k, v in state.items() if not k.startswith(TERMINATION_PREFIX)}
+    new_head = add_termination and model_config.termination_head and (first_version or not stored.termination_head)
     ignore = set(RUNTIME_KEYS)
     if widen:
         ignore |= {k for k in _flatten(model_config.to_dict()) if k.startswith(GUIDE_KEYS)}

@@ -213,7 +213,8 @@ class LossConfig(_DictMixin):
     """Weight of the termination head's binary cross-entropy (termination_head.py; not in the paper)."""
     termination_pos_weight: float = 1.0
     """BCE weight of the terminal steps against the others (torch's pos_weight): terminal steps are
-    rare (one per terminated episode); train_world_model sets it from the training set's ratio."""
+    rare (one per terminated episode); train_world_model sets it to the square root of the
+    training set's ratio of other steps to terminal ones."""
     context_dropout: float = 0.0
     """Training only: probability that a clip's past context frames are all replaced by its current
     frame in the model's input, so that the ongoing motion cannot be read off the past and has to

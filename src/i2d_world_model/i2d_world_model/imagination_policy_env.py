@@ -23,11 +23,12 @@ cannot tell imagination from the simulator:
 - Ends: `terminated` where the termination head (termination_head.py) gives the step a probability
   >= `termination_threshold` (the recorded episodes terminate on collision or off-road: no
   bootstrap). The threshold applies to the head's sigmoid as trained: with a BCE pos_weight w
-  (config.loss.termination_pos_weight) that is the probability under classes balanced by w, not
+  (config.loss.termination_pos_weight) that is the probability under classes reweighted by w, not
   the calibrated one (`termination_head.calibrated_probability`); a caller who wants a calibrated
-  threshold converts it (`termination_head.head_threshold`); `truncated` after `episode_length` steps (T; bootstrap from `final_obs`). A world
-  model without the head (a checkpoint written before it existed) ends episodes at T only, and the
-  env says so in a log line at construction.
+  threshold converts it (`termination_head.head_threshold`; at 0.5 calibrated it ended almost no
+  held-out episode, docs/world_model_training.md). `truncated` after `episode_length` steps (T;
+  bootstrap from `final_obs`). A world model without the head (a checkpoint written before it
+  existed) ends episodes at T only, and the env says so in a log line at construction.
 - Observations: the last `context_length` + 1 frames of the world model's window (the policy may
   use a shorter context than the world model, never a longer one); frames must be the policy's
   size (`image_size`): a ValueError names both sizes, nothing is resized.

@@ -16,9 +16,11 @@ or the route's end is a truncation and counts as "continues"), given that it had
   With the internal fallback encoder the termination loss also trains that encoder, shared with
   the reward head; an external encoder stays frozen.
 - Output: one logit per step; `torch.sigmoid` gives the probability. Trained with
-  `termination_loss`, a binary cross-entropy whose `pos_weight` (config.loss.termination_pos_weight)
-  balances the rare terminal steps against the rest: one per terminated episode, against ~9 x 50
-  non-terminal (step, clip) pairs of the same episode.
+  `termination_loss`, a binary cross-entropy whose `pos_weight` w (config.loss.termination_pos_weight)
+  weighs up the rare terminal steps: one per terminated episode, against ~9 x 50 non-terminal
+  (step, clip) pairs of the same episode (train_world_model: w = the square root of that ratio). The sigmoid
+  is then the probability under classes reweighted by w; `calibrated_probability` undoes it
+  (odds / w), `head_threshold` maps a calibrated threshold to the head's output.
 - Data: the label of future step i is `BagSteps.terminated` of that step's row; the terminal row is
   the episode's final tick, whose frame the bridge publishes (dataset.py, `episode_ends=True`).
 """

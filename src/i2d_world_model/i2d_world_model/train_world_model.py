@@ -136,8 +136,10 @@ class Args:
     """Also train on the clips that start at an episode's first P steps, the past padded with its
     first frame as SimPolicyEnv pads its windows (the quickest collisions need it)."""
     termination_pos_weight: float = -1.0
-    """BCE weight of the terminal steps (loss.termination_pos_weight); <= 0 = the training set's ratio
-    of other steps to terminal ones (both classes weigh the same)."""
+    """BCE weight of the terminal steps (loss.termination_pos_weight); <= 0 = the square root of the
+    training set's ratio of other steps to terminal ones (on held-out drives it found as many
+    terminations as the full ratio, which weighs both classes the same, and raised no false alarm
+    against the ratio's 10-16: docs/world_model_training.md)."""
     heads_only: bool = False
     """Train only the reward and termination heads (and the fallback state encoder they share) on the
     recorded frames; the denoiser is neither called nor changed."""
@@ -443,7 +445,7 @@ def _train(args: Args, stop_request) -> int:
             say('WARNING: no episode terminates in the training clips: the termination head sees no positives '
                 '(record episodes that end in collisions, keep --episode-ends and --pad-start on)')
         weight = args.termination_pos_weight if args.termination_pos_weight > 0 else \
-            balanced_pos_weight(n_terminal, n_pairs)
+            math.sqrt(balanced_pos_weight(n_terminal, n_pairs))
         cfg = _override(cfg, '--termination-pos-weight', 'loss', termination_pos_weight=weight)
         say(f'termination head: {n_terminal} terminal of {n_pairs} training steps, pos_weight {weight:.1f}')
 
@@ -469,10 +471,14 @@ def _train(args: Args, stop_request) -> int:
             if saved.get(key, getattr(Args, key)) != getattr(args, key):
                 raise SystemExit(f'train_world_model: {state_path} was trained with --{key} {saved.get(key)!r}, '
                                  f'not {getattr(args, key)!r}')
-        if model.termination_head is not None and not any(k.startswith('termination_head.') for k in st['model']):
-            raise SystemExit(f'train_world_model: {state_path} was written before the termination head existed; '
-                             f'continue from its weights with --init-from {model_path} (a new optimizer, the head '
-                             'starting fresh) instead of --resume')
+        first = st['model'].get('termination_head.mlp.0.weight')
+        if model.termination_head is not None and (
+                not any(k.startswith('termination_head.') for k in st['model'])
+                or (first is not None and first.shape[1] == cfg.reward.state_dim + 2)):
+            raise SystemExit(f'train_world_model: {state_path} was written before the termination head existed '
+                             "(or with its first version, which also read the step's action); continue from its "
+                             f'weights with --init-from {model_path} (a new optimizer, the head starting fresh) '
+                             'instead of --resume')
         try:
             model.load_state_dict(st['model'])
         except RuntimeError as exc:  # e.g. the preset's plan_warp changed since, or --plan-warp differs
