@@ -998,13 +998,10 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- stage (3): policy
 def head_threshold(threshold: float, pos_weight: float) -> float:
-    """The termination head's output that means probability ``threshold`` of terminating.
-
-    Trained with BCE weight w on the terminal steps, the head settles at odds w x the true odds
-    (at its initialisation, with a balanced w, at exactly 0.5 everywhere): the true odds t / (1 - t)
-    are the head's w t / (1 - t), i.e. a head output of w t / (w t + 1 - t)."""
-    t, w = float(threshold), float(pos_weight)
-    return 1.0 if t >= 1.0 else min(1.0, w * t / (w * t + 1.0 - t))
+    """The termination head's output that means probability ``threshold`` of terminating (a head
+    trained with BCE weight w settles at odds w x the true odds): termination_head's mapping."""
+    from i2d_world_model.termination_head import head_threshold as to_head_scale
+    return min(1.0, to_head_scale(threshold, pos_weight))
 
 
 def make_imagination_env(model, bags: Path, n_envs: int, context_length: int, action_space, rank: int,
