@@ -77,3 +77,34 @@ def test_validation():
                  segments=(Segment(40.0),), vehicles=0, traffic_speed=(0.0, 0.0), lead_gap=5.0)
     auto = dataclasses.replace(base, time_limit=None)
     assert auto.time_limit == pytest.approx(16.0)              # ceil(1.5 * 20 / 1.944)
+
+
+@pytest.mark.parametrize('name', PAPER_SCENARIOS)
+def test_traffic_never_walls_off_the_road_when_the_ego_gets_there(name):
+    """plan_traffic's rule, checked from its outputs: with every car at its constant speed and
+    the ego at its own, the times the ego is alongside cars (centres within 10 m, widened by 2 s)
+    never cover every lane at once, on 25 starts per scenario (docs/oracle.md, placement)."""
+    import numpy as np
+
+    from i2d_sim_bridge.road import RoadGeometry, plan_traffic
+
+    sc = get_scenario(name)
+    geom = RoadGeometry.from_scenario(sc)
+    if geom.lanes < 2:
+        pytest.skip('one lane')
+    for seed in range(25):
+        rng = np.random.default_rng(seed)
+        ego_s = float(rng.uniform(*sc.spawn_range))
+        ego_lane = int(sc.ego_lane if sc.ego_lane is not None else rng.integers(sc.lanes))
+        specs = plan_traffic(sc, geom, ego_s, ego_lane, rng)
+        assert len(specs) == sc.vehicles, (name, seed, len(specs))
+
+        def alongside(t):
+            rel = max(sc.ego_speed - t.speed, 0.05)
+            return (t.s - ego_s - 10.0) / rel - 2.0, (t.s - ego_s + 10.0) / rel + 2.0
+
+        spans = [(alongside(t), t.lane) for t in specs]
+        for (a0, a1), _ in spans:
+            for probe in (a0, 0.5 * (a0 + a1), a1):
+                busy = {lane for (b0, b1), lane in spans if b0 <= probe <= b1}
+                assert len(busy) < geom.lanes, (name, seed, probe, busy)

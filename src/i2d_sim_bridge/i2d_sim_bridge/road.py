@@ -348,45 +348,60 @@ class TrafficSpec:
 
 def plan_traffic(scenario: Scenario, geom: RoadGeometry, ego_s: float, ego_lane: int,
                  rng: np.random.Generator, length: float = 5.0,
-                 max_tries: int = 400) -> list[TrafficSpec]:
+                 max_tries: int = 400, pass_margin: float = 2.0) -> list[TrafficSpec]:
     """Seeded, non-overlapping start places and speeds of the scenario's traffic.
 
     All vehicles start ahead of the ego within ``scenario.traffic_zone``; two cars in one lane are
-    at least ``length + 6`` m apart (centre to centre), and within any +-(length + 5) m window at
-    least one lane stays free, so the road is never walled off. ``lead_gap`` puts the first car in
-    the ego's lane at that distance. Fewer cars than asked are returned only if the zone is full.
+    at least ``length + 6`` m apart (centre to centre), and the road is never walled off when the
+    ego gets there: with every car at its constant speed and the ego at ``scenario.ego_speed``
+    from ``ego_s``, the time the ego is alongside a car (centres within ``length + 5`` m), widened
+    by ``pass_margin`` s on both sides for a lane change, overlaps those of cars in at most
+    ``lanes - 2`` other lanes, so one lane is always free then. (A window checked at spawn time
+    is not enough: the cars drive at different speeds and drift into a wall across all lanes
+    before the slow-closing ego arrives.) ``lead_gap`` puts the first car in the ego's lane at
+    that distance. Fewer cars than asked are returned only if the zone is full.
     """
     specs: list[TrafficSpec] = []
     palette = scenario.appearance.vehicle_colors
     spacing, window = length + 6.0, length + 5.0
     s_max = geom.length - RUN_OUT * 0.5
 
-    def fits(s: float, lane: int) -> bool:
+    def passing(s: float, speed: float) -> tuple[float, float]:
+        """When the ego is alongside a car that starts at ``s`` with ``speed`` [s since reset]."""
+        rel = max(scenario.ego_speed - speed, 0.05)
+        return (s - ego_s - window) / rel - pass_margin, (s - ego_s + window) / rel + pass_margin
+
+    def fits(s: float, lane: int, speed: float) -> bool:
         if s > s_max or s - ego_s < length + 4.0:
             return False
         if any(t.lane == lane and abs(t.s - s) < spacing for t in specs):
             return False
         if geom.lanes > 1:
-            near = {t.lane for t in specs if abs(t.s - s) < window} | {lane}
-            if len(near) >= geom.lanes:
+            a0, a1 = passing(s, speed)
+            busy = {lane}
+            for t in specs:
+                b0, b1 = passing(t.s, t.speed)
+                if b0 < a1 and a0 < b1:
+                    busy.add(t.lane)
+            if len(busy) >= geom.lanes:
                 return False
         return True
 
-    def add(s: float, lane: int) -> None:
-        speed = float(rng.uniform(*scenario.traffic_speed))
+    def add(s: float, lane: int, speed: float) -> None:
         color = tuple(int(c) for c in palette[int(rng.integers(len(palette)))])
         specs.append(TrafficSpec(float(s), int(lane), speed, color))
 
     if scenario.lead_gap is not None and scenario.vehicles > 0:
-        add(ego_s + scenario.lead_gap, ego_lane)
+        add(ego_s + scenario.lead_gap, ego_lane, float(rng.uniform(*scenario.traffic_speed)))
     lo, hi = scenario.traffic_zone
     tries = 0
     while len(specs) < scenario.vehicles and tries < max_tries:
         tries += 1
         s = ego_s + float(rng.uniform(lo, hi))
         lane = int(rng.integers(geom.lanes))
-        if fits(s, lane):
-            add(s, lane)
+        speed = float(rng.uniform(*scenario.traffic_speed))
+        if fits(s, lane, speed):
+            add(s, lane, speed)
     return specs
 
 
