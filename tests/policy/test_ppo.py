@@ -245,3 +245,19 @@ def test_auxiliary_label_loss_teaches_the_encoder_what_the_labels_say():
         ppo_update(actor, actor.sampler, batch, PPOConfig(aux_label_coef=1.0), opts)
     with pytest.raises(ValueError, match='aux_label_coef'):
         PPOConfig(aux_label_coef=-1.0)
+
+
+def test_lr_factor_and_set_learning_rates():
+    from i2d_policy.ppo import lr_factor, set_learning_rates
+    assert lr_factor(PPOConfig(), 10**9) == 1.0
+    cfg = PPOConfig(lr_schedule='linear', lr_anneal_env_steps=100, lr_final_frac=0.1, lr_policy=1e-3, lr_value=2e-3)
+    assert [lr_factor(cfg, s) for s in (0, 50, 100, 1000)] == pytest.approx([1.0, 0.55, 0.1, 0.1])
+    opts = {'policy': torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0),
+            'value': torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0)}
+    assert set_learning_rates(opts, cfg, 50) == pytest.approx(0.55)
+    assert opts['policy'].param_groups[0]['lr'] == pytest.approx(0.55e-3)
+    assert opts['value'].param_groups[0]['lr'] == pytest.approx(1.1e-3)
+    with pytest.raises(ValueError, match='lr_schedule'):
+        PPOConfig(lr_schedule='cosine')
+    with pytest.raises(ValueError, match='lr_final_frac'):
+        PPOConfig(lr_schedule='linear', lr_final_frac=1.5)

@@ -214,3 +214,23 @@ def test_train_in_a_given_env_is_the_same_loop(tmp_path):
         obs_shape = (3, 3, 16, 16)
     with pytest.raises(ValueError, match='observations'):
         train(resolve_config(tiny_args(tmp_path / 'wrong'))[0], make_env=lambda *a: Wrong())
+
+
+def test_linear_learning_rate_schedule_is_logged_and_resumes_exactly(tmp_path):
+    """--ppo.lr_schedule linear: the rate of each update follows the steps collected before it
+    (logged as lr_policy), and a run split by a resume equals a straight one."""
+    small = ['--preset', 'tiny', '--ppo.lr_schedule', 'linear', '--ppo.lr_anneal_env_steps', '16',
+             '--ppo.lr_final_frac', '0.25']
+    straight, split = tmp_path / 'straight', tmp_path / 'split'
+    main([*small, '--run.out_dir', str(straight), '--run.iterations', '3'])
+    main([*small, '--run.out_dir', str(split), '--run.iterations', '2'])
+    main([*small, '--run.out_dir', str(split), '--run.iterations', '3', '--run.resume', 'auto'])
+    log = rows(straight)
+    per_iter = int(log[0]['env_steps'])
+    lr0 = TrainConfig.tiny().ppo.lr_policy
+    for r in log:
+        before = int(r['env_steps']) - per_iter
+        want = lr0 * (1.0 - 0.75 * min(1.0, before / 16))
+        assert float(r['lr_policy']) == pytest.approx(want, rel=1e-9)
+    assert float(log[-1]['lr_policy']) < float(log[0]['lr_policy'])
+    assert rows(split) == log and digest(split) == digest(straight)

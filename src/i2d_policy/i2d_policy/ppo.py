@@ -52,6 +52,14 @@ class PPOConfig:
     """Adam learning rate of the U-Net (and of the encoder when ``train_encoder``)."""
     lr_value: float = 1e-3
     """Adam learning rate of the value head."""
+    lr_schedule: str = 'constant'
+    """'constant', or 'linear': both learning rates fall linearly with the online env steps
+    collected so far, from their value to ``lr_final_frac`` of it at ``lr_anneal_env_steps``,
+    and stay there (:func:`lr_factor`; set by the trainer before each update)."""
+    lr_anneal_env_steps: int = 100_000
+    """Online env steps (over all ranks) at which the linear schedule reaches its final value."""
+    lr_final_frac: float = 0.1
+    """Final learning rate of the linear schedule, as a fraction of the initial one."""
     n_epochs: int = 5
     """Passes over the batch per update."""
     minibatch_size: int = 256
@@ -97,6 +105,11 @@ class PPOConfig:
     0 disables."""
 
     def __post_init__(self) -> None:
+        if self.lr_schedule not in ('constant', 'linear'):
+            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
+        if self.lr_anneal_env_steps < 1 or not 0.0 <= self.lr_final_frac <= 1.0:
+            raise ValueError(f'lr_anneal_env_steps must be >= 1 and lr_final_frac in [0, 1], got '
+                             f'{self.lr_anneal_env_steps} and {self.lr_final_frac}')
         if self.clip_schedule not in ('constant', 'exponential'):
             raise ValueError(f"clip_schedule must be 'constant' or 'exponential', got {self.clip_schedule!r}")
         if self.advantage not in ('td0', 'gae'):
@@ -236,6 +249,24 @@ def clip_ratios(cfg: PPOConfig, n_ft_steps: int) -> torch.Tensor:
     x = torch.arange(n_ft_steps, dtype=torch.float64) / (n_ft_steps - 1)
     grow = (torch.exp(cfg.clip_rate * x) - 1) / (math.exp(cfg.clip_rate) - 1)
     return (cfg.clip_ratio_base + (cfg.clip_ratio - cfg.clip_ratio_base) * grow).float()
+
+
+def lr_factor(cfg: PPOConfig, env_steps: int) -> float:
+    """The learning rates' multiplier after ``env_steps`` online env steps (``cfg.lr_schedule``)."""
+    if cfg.lr_schedule == 'constant':
+        return 1.0
+    done = min(1.0, max(0, env_steps) / cfg.lr_anneal_env_steps)
+    return 1.0 - (1.0 - cfg.lr_final_frac) * done
+
+
+def set_learning_rates(optimizers: dict[str, torch.optim.Optimizer], cfg: PPOConfig, env_steps: int) -> float:
+    """Set the optimizers of :func:`make_optimizers` to the schedule's rates at ``env_steps``;
+    returns the factor. A pure function of the step count, so a resumed run gets the same rates."""
+    f = lr_factor(cfg, env_steps)
+    for name, base in (('policy', cfg.lr_policy), ('value', cfg.lr_value)):
+        for group in optimizers[name].param_groups:
+            group['lr'] = base * f
+    return f
 
 
 def make_optimizers(actor: nn.Module, cfg: PPOConfig,

@@ -77,7 +77,7 @@ from .evaluate_policy import dpa_plan, run_episodes
 from .encoder_pretraining import (ContrastivePretrainConfig, StateLabelHead, TemporalContrastiveHead, freeze,
                                   linear_probe_r2, pretrain_step, trainable_parameters)
 from .policy_env import check_training_episodes, DRIVING_STATE_LABELS, PolicyEnv, SimEnvConfig, SimPolicyEnv
-from .ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update
+from .ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update, set_learning_rates
 from .conv_backbone import ConvBackboneConfig
 from .state_encoder import StateEncoder, StateEncoderConfig
 from .unet1d import UNet1DConfig
@@ -637,7 +637,7 @@ def parameter_digest(module: torch.nn.Module) -> str:
 
 CSV_FIELDS = ('iteration', 'env_steps', 'episodes', 'return_mean', 'route_completion', 'success_rate',
               'collision_rate', 'step_reward_mean', 'pg_loss', 'value_loss', 'approx_kl', 'clipfrac',
-              'explained_variance', 'grad_norm', 'ratio_max_dev', 'epochs', 'aux_label_mse', 'time_rollout_s',
+              'explained_variance', 'grad_norm', 'ratio_max_dev', 'epochs', 'aux_label_mse', 'lr_policy', 'time_rollout_s',
               'time_update_s', 'time_iteration_s', 'env_steps_per_s', 'denoise_transitions_per_s',
               'ticks_per_s', 'wall_time_s')
 TIMING_FIELDS = ('time_rollout_s', 'time_update_s', 'time_iteration_s', 'env_steps_per_s',
@@ -938,6 +938,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
 
         # ---- 2. PPO update over the denoising MDP (gradients averaged over ranks)
         t1 = time.perf_counter()
+        lr_f = set_learning_rates(optimizers, cfg.ppo, env_steps)   # (the steps before this batch)
         ppo_logs = ppo_update(ppo_view, actor.sampler, batch, cfg.ppo, optimizers, generator=generators['update'],
                               all_reduce=ddp.all_reduce_mean if ddp.enabled else None)
         t_update = time.perf_counter() - t1
@@ -962,6 +963,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                **{k: ppo_logs.get(k, float('nan')) for k in ('pg_loss', 'value_loss', 'approx_kl', 'clipfrac',
                                                              'explained_variance', 'grad_norm', 'ratio_max_dev',
                                                              'epochs', 'aux_label_mse')},
+               'lr_policy': cfg.ppo.lr_policy * lr_f,
                'time_rollout_s': t_rollout, 'time_update_s': t_update, 'time_iteration_s': t_iter,
                'env_steps_per_s': steps_per_iter / t_iter,
                'denoise_transitions_per_s': steps_per_iter * n_ft / t_iter,
