@@ -142,14 +142,91 @@ def test_each_malformed_request_is_rejected_and_service_keeps_serving(rig):
     assert len(good.frames) == CFG.horizon
 
 
-def test_missing_checkpoint_fails_at_start(ros_context, tmp_path):
+def test_missing_checkpoint_fails_at_start(ros_context, tmp_path, monkeypatch):
+    from i2d_world_model import diffdreamer_node
     from i2d_world_model.diffdreamer_node import DiffDreamerNode, WorldModelSetupError
 
-    with pytest.raises(WorldModelSetupError, match='no world-model checkpoint'):
-        DiffDreamerNode(context=ros_context, parameter_overrides=_params(device='cpu'))
     missing = str(tmp_path / 'nope.pt')
     with pytest.raises(WorldModelSetupError, match='not found'):
         DiffDreamerNode(context=ros_context, parameter_overrides=_params(checkpoint=missing, device='cpu'))
+    # no checkpoint parameter: the shipped world model, which must be there
+    monkeypatch.setattr(diffdreamer_node, 'shipped_checkpoint', lambda: tmp_path / 'nope.pt')
+    with pytest.raises(WorldModelSetupError, match=r'the shipped world model .*nope\.pt.* is missing'):
+        DiffDreamerNode(context=ros_context, parameter_overrides=_params(device='cpu'))
+
+
+def _corrupt_checkpoint(tmp_path):
+    """A DiffDreamer.save file cut in half (an interrupted copy)."""
+    from i2d_world_model.world_model import DiffDreamer
+
+    good = tmp_path / 'good.pt'
+    DiffDreamer(C.tiny()).save(good)
+    bad = tmp_path / 'corrupt.pt'
+    data = good.read_bytes()
+    bad.write_bytes(data[:len(data) // 2])
+    return bad
+
+
+def test_corrupt_checkpoint_fails_at_start_naming_the_file(ros_context, tmp_path, monkeypatch):
+    from i2d_world_model import diffdreamer_node
+    from i2d_world_model.diffdreamer_node import DiffDreamerNode, WorldModelSetupError
+
+    bad = _corrupt_checkpoint(tmp_path)
+    with pytest.raises(WorldModelSetupError, match=r"world-model checkpoint '.*corrupt\.pt' cannot be used: .*corrupt"):
+        DiffDreamerNode(context=ros_context, parameter_overrides=_params(checkpoint=str(bad), device='cpu'))
+    monkeypatch.setattr(diffdreamer_node, 'shipped_checkpoint', lambda: bad)
+    with pytest.raises(WorldModelSetupError, match=r"the shipped world model '.*corrupt\.pt' cannot be used"):
+        DiffDreamerNode(context=ros_context, parameter_overrides=_params(device='cpu'))
+    # allow_random_init without a checkpoint does not touch the shipped file
+    node = DiffDreamerNode(context=ros_context, parameter_overrides=_params(
+        allow_random_init=True, preset='tiny', device='cpu', warmup=0))
+    node.destroy_node()
+
+
+def test_executable_exits_nonzero_naming_the_corrupt_checkpoint(tmp_path):
+    import subprocess
+    import sys
+
+    from i2d_common.dds import ros_environment
+
+    bad = _corrupt_checkpoint(tmp_path)
+    proc = subprocess.run([sys.executable, '-m', 'i2d_world_model.diffdreamer_node', '--ros-args',
+                           '-p', f'checkpoint:={bad}'], env=ros_environment(), capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert 'fatal' in proc.stderr and f"'{bad}' cannot be used" in proc.stderr, proc.stderr
+
+
+def test_serves_the_shipped_model_with_no_parameters(ros_context):
+    """No parameters at all: the shipped world model (models/diffdreamer_default.pt) answers a request
+    at its own frame size."""
+    from i2d_world_model.checkpoint import read_checkpoint
+    from i2d_world_model.diffdreamer_node import SERVICE, DiffDreamerNode, shipped_checkpoint
+
+    path = shipped_checkpoint()
+    assert path.is_file(), f'{path} missing: the shipped world model must be in src/i2d_world_model/models/'
+    mc = read_checkpoint(path, 'diffdreamer')['config']
+    assert (mc.image_width, mc.image_height) == (64, 64)   # the camera size drive gives the DPA
+    node = DiffDreamerNode(context=ros_context)
+    peer = Node('imagine_client', context=ros_context)
+    ex = MultiThreadedExecutor(num_threads=2, context=ros_context)
+    try:
+        assert node.server.model.config == mc
+        client = peer.create_client(ImagineFutures, SERVICE)
+        ex.add_node(node)
+        ex.add_node(peer)
+        assert client.wait_for_service(timeout_sec=20)
+        size = (mc.image_height, mc.image_width)
+        req = _request(context=_context(n=mc.context_frames, size=size), path=_path(n=mc.horizon))
+        resp = _call((ex, client), req, timeout=120.0)
+        assert resp.success, resp.message
+        assert len(resp.frames) == mc.horizon and len(resp.rewards) == mc.horizon
+        assert all((m.height, m.width, m.encoding) == (*size, 'rgb8') for m in resp.frames)
+        assert all(math.isfinite(r) for r in resp.rewards)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        peer.destroy_node()
 
 
 def test_loads_a_checkpoint(ros_context, tmp_path):

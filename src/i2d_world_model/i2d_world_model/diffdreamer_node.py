@@ -1,7 +1,13 @@
 """The ``diffdreamer`` node: serves ``world_model/imagine`` (i2d_interfaces/srv/ImagineFutures).
 
+    diffdreamer                                                          # the shipped world model
     diffdreamer --ros-args -p checkpoint:=runs/wm/checkpoint.pt
     diffdreamer --ros-args -p allow_random_init:=true -p preset:=tiny     # no weights (tests, demos)
+
+With no parameters it serves the world model that ships with the package,
+``share/i2d_world_model/models/diffdreamer_default.pt`` (installed by ``colcon build`` from
+``src/i2d_world_model/models/``; how it was trained: ``models/README.md`` there). ``checkpoint:=``
+overrides it, ``allow_random_init:=true`` (with no checkpoint) serves an untrained model instead.
 
 Request: ``context`` (P + 1 sensor_msgs/Image, oldest first, rgb8, the model's size),
 ``trajectory`` (nav_msgs/Path, H poses in ``base_link`` as the DPA publishes them), ``seed``.
@@ -19,8 +25,10 @@ The service lives in its own ``MutuallyExclusiveCallbackGroup`` and ``main()`` s
 Each request's latency (decode, imagine, encode) is logged, throttled to one line per
 ``log_period`` seconds, with the running count and mean.
 
-Parameters: ``checkpoint`` (a ``DiffDreamer.save`` file; empty = none), ``allow_random_init``
-(false: a missing checkpoint is a :class:`WorldModelSetupError` at start), ``preset`` (config of a
+Parameters: ``checkpoint`` (a ``DiffDreamer.save`` file; empty = the shipped one, unless
+``allow_random_init``), ``allow_random_init`` (with no checkpoint, a random-init model of ``preset``
+instead of the shipped one; a missing, unreadable or incompatible checkpoint, the shipped one
+included, is a :class:`WorldModelSetupError` at start that names the file), ``preset`` (config of a
 random-init model: tiny/default/large), ``device`` ('auto' = cuda if available), ``sampler_steps``
 (0 = the checkpoint's config), ``trajectory_frame``, ``threads`` (torch intra-op threads, default 1, 0 = leave; set in the executor
 thread that imagines, since OpenMP's thread count is per thread),
@@ -35,6 +43,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,6 +63,29 @@ from .checkpoint import CheckpointError
 from .world_model import DiffDreamer
 
 SERVICE = 'world_model/imagine'
+
+SHIPPED_MODEL = Path('models') / 'diffdreamer_default.pt'
+"""The shipped world model, relative to the package's share folder (and to src/i2d_world_model/)."""
+
+
+def shipped_checkpoint() -> Path:
+    """The world model the node serves by default: the installed share folder's
+    ``models/diffdreamer_default.pt``, else the source tree's (a plain checkout without the ament
+    index). The path is returned even where no file is (the caller reports it)."""
+    candidates = []
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            candidates.append(Path(get_package_share_directory('i2d_world_model')) / SHIPPED_MODEL)
+        except PackageNotFoundError:
+            pass
+    except ImportError:
+        pass
+    candidates.append(Path(__file__).resolve().parents[1] / SHIPPED_MODEL)
+    for c in candidates:
+        if c.is_file():
+            return c
+    return candidates[0]
 
 
 class WorldModelSetupError(ValueError):
@@ -92,19 +124,42 @@ def build_model(cfg: ServerConfig) -> DiffDreamer:
     if cfg.checkpoint:
         if not os.path.exists(cfg.checkpoint):
             raise WorldModelSetupError(f'world-model checkpoint not found: {cfg.checkpoint!r}')
-        try:
-            model = DiffDreamer.load(cfg.checkpoint, map_location=device)
-        except (CheckpointError, FileNotFoundError) as exc:
-            raise WorldModelSetupError(str(exc)) from exc
+        model = _load(cfg.checkpoint, device)
     elif cfg.allow_random_init:
         if cfg.preset not in C.PRESETS:
             raise WorldModelSetupError(f'preset must be one of {sorted(C.PRESETS)}, got {cfg.preset!r}')
         torch.manual_seed(cfg.random_init_seed)
         model = DiffDreamer(C.PRESETS[cfg.preset]()).to(device)
     else:
-        raise WorldModelSetupError('no world-model checkpoint given (parameter checkpoint is empty); '
-                                   'set checkpoint:=PATH, or allow_random_init:=true for an untrained model')
+        path = shipped_checkpoint()
+        if not path.is_file():
+            raise WorldModelSetupError(
+                f'the shipped world model {str(path)!r} is missing (build the workspace: bash scripts/setup.sh); '
+                'set checkpoint:=PATH, or allow_random_init:=true for an untrained model')
+        model = _load(str(path), device, shipped=True)
     return model.eval()
+
+
+def source_of(cfg: ServerConfig) -> str:
+    """What ``build_model(cfg)`` serves, for the node's log line."""
+    if cfg.checkpoint:
+        return f'checkpoint {cfg.checkpoint}'
+    if cfg.allow_random_init:
+        return f'RANDOM-INIT {cfg.preset}'
+    return f'the shipped world model {shipped_checkpoint()}'
+
+
+def _load(path: str, device: torch.device, shipped: bool = False) -> DiffDreamer:
+    """DiffDreamer.load (torch.load(weights_only=True), checkpoint.py); every failure -- not a
+    checkpoint, truncated, another model kind, a config this code cannot read, weights that do not
+    fit -- is a WorldModelSetupError naming the file."""
+    try:
+        return DiffDreamer.load(path, map_location=device)
+    except (CheckpointError, FileNotFoundError) as exc:
+        what = 'the shipped world model' if shipped else 'world-model checkpoint'
+        hint = (' (replace it, e.g. git checkout src/i2d_world_model/models/, or set checkpoint:=PATH)'
+                if shipped else '')
+        raise WorldModelSetupError(f'{what} {path!r} cannot be used: {exc}{hint}') from exc
 
 
 def request_arrays(context_msgs, path_msg, model_cfg: C.WorldModelConfig,
@@ -210,9 +265,10 @@ class ImagineServer:
 
 # ==================================================================================== the node
 SPECS = {
-    'checkpoint': ParamSpec('checkpoint', 'DiffDreamer checkpoint (DiffDreamer.save); empty = none', read_only=True),
-    'allow_random_init': ParamSpec('allow_random_init', 'without a checkpoint, serve a random-init model of `preset`',
-                                   read_only=True),
+    'checkpoint': ParamSpec('checkpoint', 'DiffDreamer checkpoint (DiffDreamer.save); empty = the shipped one, '
+                            'share/i2d_world_model/models/diffdreamer_default.pt', read_only=True),
+    'allow_random_init': ParamSpec('allow_random_init', 'without a checkpoint, serve a random-init model of `preset` '
+                                   'instead of the shipped one', read_only=True),
     'preset': ParamSpec('preset', 'config preset of a random-init model: tiny, default, large', read_only=True),
     'device': ParamSpec('device', "'auto' (cuda if available), 'cpu', 'cuda', 'cuda:N'", read_only=True),
     'sampler_steps': ParamSpec('sampler_steps', 'denoising steps per imagine; 0 = the config\'s', (0, 1000),
@@ -244,7 +300,7 @@ class DiffDreamerNode(Node):
         self._group = MutuallyExclusiveCallbackGroup()
         self.srv = self.create_service(ImagineFutures, SERVICE, self._on_imagine, callback_group=self._group)
         self.get_logger().info(
-            f'serving {SERVICE}: {"checkpoint " + values["checkpoint"] if values["checkpoint"] else "RANDOM-INIT " + values["preset"]}'
+            f'serving {SERVICE}: {source_of(self.server.cfg)}'
             f', {mc.image_width}x{mc.image_height}, P+1 = {mc.context_frames}, H = {mc.horizon}, '
             f'device {self.server.model.device}, {self.server.precision}, '
             f'sampler steps {self.server.n_steps or mc.edm.n_sampling_steps}')
@@ -265,7 +321,16 @@ class DiffDreamerNode(Node):
 
 
 def main(args=None) -> int:
-    return spin_node(DiffDreamerNode, args=args, executor='multi')
+    """The executable. Once the node is destroyed and rclpy shut down, the process ends at once
+    (``os._exit``): what is left is the interpreter's teardown of torch, ~1 s of CPU that took 5-7 s
+    on the shared 2-core machine, longer than the grace ``drive`` gives a node per signal. The
+    node owns no files; stdout and stderr are flushed first."""
+    import sys
+
+    code = spin_node(DiffDreamerNode, args=args, executor='multi')
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(code or 0))
 
 
 if __name__ == '__main__':
