@@ -191,32 +191,28 @@ def test_stack_listens_on_loopback_only(tmp_path):
             os.environ['ROS_DOMAIN_ID'] = old
 
 
-@pytest.mark.parametrize('mode', ['lockstep', 'realtime'])
-def test_ctrl_c_shuts_the_stack_down(tmp_path, mode):
-    import signal
+def start_drive(tmp_path, *extra: str) -> tuple[subprocess.Popen, list[str]]:
+    """drive (rule planner, many episodes, recorded) started and connected -> (process, its lines so far)."""
     import time
 
-    # many episodes: the signal must come while it drives (one rule-planner episode of day_straight
-    # can end in ~3 s on an idle machine)
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--planner', 'rule', '--quiet',
            '--episodes', '50', '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
-           '--record', str(tmp_path / 'bag'), '--mode', mode]
+           '--record', str(tmp_path / 'bag'), *extra]
     proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120
     lines = []
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         lines.append(line)
-        if 'graph connected' in line:
+        if 'graph connected' in line or not line:
             break
-    time.sleep(4.0)  # let it drive a little (under load the first reset may wait for discovery)
-    proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 130, ''.join(lines) + out
-    # a one-line message, no traceback (in realtime mode rclpy raises ExternalShutdownException)
-    assert 'drive: interrupted' in out and 'Traceback' not in out, out
-    logs = tmp_path / 'run' / 'logs'
+    assert 'graph connected' in lines[-1], ''.join(lines)
+    return proc, lines
+
+
+def assert_stopped_cleanly(tmp_path, out: str) -> dict:
+    """No node left, the bag complete and readable, the metrics written -> metrics.json."""
     pids_alive = subprocess.run(['pgrep', '-f', str(tmp_path)], capture_output=True, text=True).stdout.split()
     assert not pids_alive, f'processes left running: {pids_alive}'
     # The recorder closed its bag on the way down: it is complete and readable.
@@ -229,11 +225,85 @@ def test_ctrl_c_shuts_the_stack_down(tmp_path, mode):
     for episode, steps in by_episode.items():
         assert steps == list(range(len(steps))), (episode, steps[:20])
     assert list(by_episode) == sorted(by_episode)
-    assert logs.is_dir()
+    assert (tmp_path / 'run' / 'logs').is_dir()
+    metrics = json.loads((tmp_path / 'run' / 'metrics.json').read_text())
+    assert metrics['episodes'] or metrics['partial'], metrics
+    assert 'drive: metrics in' in out
+    return metrics
 
 
-def test_idle_node_stops_on_sigterm(tmp_path):
-    """A node with no traffic at all still exits promptly and cleanly on SIGTERM."""
+@pytest.mark.parametrize('mode,sig', [('lockstep', 'SIGTERM'), ('realtime', 'SIGINT')])
+def test_a_signal_stops_drive_with_one_line_its_metrics_and_a_closed_bag(tmp_path, mode, sig):
+    """Ctrl-C (SIGINT) or SIGTERM mid-episode: one line, the partial episode's metrics, exit 130 / 143,
+    no node left, the bag complete. In realtime mode rclpy's handler makes the spin raise
+    ExternalShutdownException (once a traceback)."""
+    import signal
+    import time
+
+    proc, lines = start_drive(tmp_path, '--mode', mode)
+    time.sleep(4.0)  # let it drive a little (under load the first reset may wait for discovery)
+    t0 = time.monotonic()
+    proc.send_signal(getattr(signal, sig))
+    out, _ = proc.communicate(timeout=60)
+    stop_s = time.monotonic() - t0
+    assert proc.returncode == 128 + getattr(signal, sig), ''.join(lines) + out
+    assert 'Traceback' not in out, out
+    stops = [ln for ln in out.splitlines() if ln.startswith('drive: stopped on')]
+    assert len(stops) == 1 and stops[0].startswith(f'drive: stopped on {sig}'), out
+    metrics = assert_stopped_cleanly(tmp_path, out)
+    if metrics['partial'] is not None:   # the signal came inside an episode (not between two)
+        assert metrics['partial']['end_reason'] == 'stopped' and 'episode so far: RC' in stops[0]
+    print(f'{mode} {sig}: exit {proc.returncode} {stop_s:.1f} s after the signal')
+
+
+@pytest.mark.parametrize('node,topic', [('rule_planner', 'plan'), ('pid_follower', 'cmd')])
+def test_a_node_that_stops_answering_is_named_not_waited_on(tmp_path, node, topic):
+    """Lockstep, a node SIGSTOPped: drive names the topic the bridge waits for and the node (stopped)
+    within --stall-timeout, stops the stack (the stopped node too), closes the bag, exits 1."""
+    import signal
+    import time
+
+    proc, lines = start_drive(tmp_path, '--mode', 'lockstep', '--stall-timeout', '4')
+    time.sleep(2.0)
+    pid = _child_pid(proc.pid, node)
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        out, _ = proc.communicate(timeout=90)
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    stall_s = time.monotonic() - t0
+    assert proc.returncode == 1, ''.join(lines) + out
+    assert 'Traceback' not in out, out
+    report = [ln for ln in out.splitlines() if ln.startswith('drive: lockstep stall:')]
+    assert len(report) == 1, out
+    assert f'waits for {topic} of tick' in report[0] and f'{node} (pid {pid}, stopped' in report[0], report
+    metrics = assert_stopped_cleanly(tmp_path, out)
+    if metrics['partial'] is not None:
+        assert metrics['partial']['end_reason'] == 'stalled'
+    print(f'{node} stopped: drive exited {stall_s:.1f} s later: {report[0]}')
+
+
+def _child_pid(parent: int, node: str) -> int:
+    """The pid of drive's child process running ``node`` (read from /proc)."""
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            text = stat.read_text()
+            cmdline = (stat.parent / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        ppid = int(text[text.rfind(')') + 2:].split()[1])
+        if ppid == parent and any(a.decode(errors='replace').endswith(f'/{node}') for a in cmdline[:3]):
+            return int(stat.parent.name)
+    raise AssertionError(f'no {node} child of {parent}')
+
+
+@pytest.mark.parametrize('sig', ['SIGTERM', 'SIGINT'])
+def test_idle_node_stops_on_a_signal(tmp_path, sig):
+    """A node with no traffic at all still exits promptly on SIGTERM / SIGINT: one line, 143 / 130."""
     import signal
     import time
 
@@ -248,7 +318,10 @@ def test_idle_node_stops_on_sigterm(tmp_path):
         if 'ready' in line:
             break
     t0 = time.monotonic()
-    proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=10)
+    proc.send_signal(getattr(signal, sig))
+    out, _ = proc.communicate(timeout=10)
     assert time.monotonic() - t0 < 3.0
-    assert proc.returncode == 0
+    assert proc.returncode == 128 + getattr(signal, sig), out
+    # one line of its own (rcl may add 'Failed to publish log message to rosout: publisher's context
+    # is invalid' when a log call races rclpy's shutdown of the context: ~1 in 6 SIGINTs)
+    assert out.strip().splitlines()[-1] == f'rule_planner: stopped on {sig}' and 'Traceback' not in out, out

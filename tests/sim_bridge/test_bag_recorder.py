@@ -201,7 +201,7 @@ def test_process_closes_a_complete_bag_on_sigterm(ctx, tmp_path):
             proc.communicate()
         executor.shutdown(timeout_sec=1.0)
         pubs.node.destroy_node()
-    assert proc.returncode == 0, log
+    assert proc.returncode == 143, log   # stopped by SIGTERM (i2d_common.graceful_stop), cleanly
     assert f'bag closed: {out} ({2 * N} messages' in log, log
     assert f'/chatter: {N}' in log and f'/sim/status: {N}' in log
     assert out.is_dir() and not partial_path(out).exists()

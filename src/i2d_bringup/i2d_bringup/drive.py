@@ -6,7 +6,9 @@ privileged ``rule_planner`` with ``--planner rule``), ``pid_follower`` and
 optionally ``bag_recorder`` with the loopback DDS settings on their own
 ``ROS_DOMAIN_ID``, waits until the graph is connected, then for each episode calls ``sim/reset``
 and follows ``sim/status`` until the episode ends. A node that dies is reported with its output and
-the script exits non-zero; Ctrl-C shuts everything down cleanly.
+the script exits non-zero; so is, in lockstep, a node that stops answering (``--stall-timeout``:
+what the bridge waits for, from which node, :mod:`.stall`). Ctrl-C or SIGTERM stops the nodes, closes
+the bag, prints one line with the episode so far and the metrics, and exits 130 / 143.
 
     drive --scenario day_straight --episodes 2 --seed 0 --record runs/bags/demo
     drive --planner rule --scenario noon_curves  # the privileged rule-based planner
@@ -26,11 +28,13 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import signal
 import sys
 import time
 from pathlib import Path
 
 from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
+from i2d_common.graceful_stop import entry_point, exit_code, stop_line, stop_signal
 
 from .processes import NodeDied, NodeSpec, Stack
 
@@ -124,6 +128,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--connect-timeout', type=float, default=120.0,
                    help='s to wait for the graph (returns as soon as it is connected; node start-up, torch import included, is slow on a busy machine)')
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode at most')
+    p.add_argument('--stall-timeout', type=float, default=30.0,
+                   help='wall s a node may leave the graph waiting (lockstep: the cmd / plan of a tick; any '
+                        'mode: sim/status) before drive reports which and exits 1 (0 = wait on)')
     p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
     p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
     args = p.parse_args(argv)
@@ -242,6 +249,7 @@ def plot_trajectories(path: Path, scenario: str, trajectories, results) -> None:
     draw_paths(RoadLines.from_scenario(scenario), paths, title=f'{scenario}: ego paths (odom)', out=path)
 
 
+@entry_point('drive')
 def main(argv=None) -> int:
     args = parse_args(argv)
     domain = args.domain_id if args.domain_id is not None else free_domain_id()
@@ -254,15 +262,17 @@ def main(argv=None) -> int:
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from .drive_client import DriveClient, GraphTimeout
+    from .drive_client import DriveClient, GraphTimeout, LockstepStall
 
     stack = Stack(stack_specs(args), ros_environment(domain), run_dir / 'logs')
     print(f'drive: ROS_DOMAIN_ID={domain}, logs in {run_dir / "logs"}', flush=True)
     stack.start()
     rclpy.init()
     client = DriveClient(stack)
+    client.watch_stalls(args.stall_timeout, args.mode == 'lockstep')
     code = 0
     results = []
+    partial = None   # the episode a stop or a stall cut short
     tpps = args.ticks_per_policy_step or DEFAULT_TICKS_PER_POLICY_STEP
     driven_steps = 0
     try:
@@ -285,13 +295,17 @@ def main(argv=None) -> int:
                       f'no further episode', flush=True)
                 break
     except (KeyboardInterrupt, ExternalShutdownException):
-        # Ctrl-C: rclpy's signal handler shuts the context down, so a spin raises
-        # ExternalShutdownException rather than KeyboardInterrupt; both are a normal stop.
-        s = client.last_status
-        partial = '' if s is None else (f' (episode so far: RC {100 * s.route_completion:.1f}%, '
-                                        f'return {s.episode_return:.2f})')
-        print(f'drive: interrupted, shutting down{partial}', file=sys.stderr)
-        code = 130
+        # Ctrl-C / SIGTERM: rclpy's signal handler shuts the context down, so a spin raises
+        # ExternalShutdownException or the entry point's StopSignal; both are a normal stop.
+        partial = client.partial_result('stopped')
+        so_far = '' if partial is None else (f' (episode so far: RC {100 * partial.route_completion:.1f}%, '
+                                             f'return {partial.episode_return:.2f}, {partial.steps} ticks)')
+        print(stop_line('drive', so_far), file=sys.stderr, flush=True)
+        code = exit_code(stop_signal() or signal.SIGINT)
+    except LockstepStall as exc:
+        partial = client.partial_result('stalled')
+        print(f'drive: {exc}', file=sys.stderr, flush=True)
+        code = 1
     except NodeDied as exc:
         print(f'drive: {exc}', file=sys.stderr)
         code = 1
@@ -303,24 +317,29 @@ def main(argv=None) -> int:
         rclpy.try_shutdown()
         codes = stack.stop(last=('bag_recorder',), drain=2.0)
         if stack.interrupted:  # Ctrl-C during the shutdown: every node is stopped all the same
-            print('drive: interrupted while stopping the nodes', file=sys.stderr)
-            code = 130
-        bad = {n: c for n, c in codes.items() if c not in (0, -2, -9, 130, None)}
+            print('drive: a second signal while stopping the nodes: the rest were killed', file=sys.stderr)
+            code = exit_code(stop_signal() or signal.SIGINT)
+        bad = {n: c for n, c in codes.items() if c not in (0, -2, -9, -15, 130, 143, None)}
         if bad and code == 0:
             print(f'drive: nodes exited uncleanly: {bad}', file=sys.stderr)
-    if results:
+    if results or partial is not None:
         from i2d_sim_bridge.metrics import format_table, summarize
-        summary = summarize(results)
-        print(format_table(results))
-        print('summary: ' + ', '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
-                                      for k, v in summary.items()))
+        summary = summarize(results) if results else {}
+        print(format_table(results + ([partial] if partial is not None else [])))
+        if partial is not None:
+            print(f'(the last row: the episode {partial.end_reason} after {partial.steps} ticks, not in the summary)')
+        if summary:
+            print('summary: ' + ', '.join(f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
+                                          for k, v in summary.items()))
         (run_dir / 'metrics.json').write_text(json.dumps(
             {'summary': summary, 'episodes': [r.as_dict() for r in results],
+             'partial': None if partial is None else partial.as_dict(),
              'ticks_per_policy_step': tpps, 'policy_steps': driven_steps,
              'args': {k: str(v) for k, v in vars(args).items()}}, indent=2))
         if not args.no_plot:
             try:
-                plot_trajectories(run_dir / 'trajectories.png', args.scenario, client.trajectories, results)
+                plot_trajectories(run_dir / 'trajectories.png', args.scenario, client.trajectories,
+                                  results + ([partial] if partial is not None else []))
             except Exception as exc:  # the picture must never cost the run its metrics
                 print(f'drive: top-down picture failed ({type(exc).__name__}: {exc}); plain plot instead',
                       file=sys.stderr)

@@ -1,6 +1,7 @@
 """The in-process ROS side of ``drive``: waits for the graph, resets episodes, follows sim/status."""
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -9,12 +10,14 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from i2d_common.stamps import stamp_to_ns
 from i2d_interfaces.msg import StepStatus
 from i2d_interfaces.srv import ResetEpisode
 from i2d_sim_bridge.metrics import EpisodeResult
 from i2d_sim_bridge.sim_bridge_node import NOT_READY
 
 from .processes import Stack
+from .stall import LockstepWatch, describe
 
 QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                  depth=50, durability=DurabilityPolicy.VOLATILE)
@@ -24,7 +27,16 @@ class GraphTimeout(RuntimeError):
     pass
 
 
+class LockstepStall(RuntimeError):
+    """A node stopped answering (:mod:`.stall`): the message says which, and what it waits for."""
+
+
 class DriveClient(Node):
+    watch: LockstepWatch | None = None
+    """What the bridge waits for (:meth:`watch_stalls`), or None."""
+    current: tuple[int, float] | None = None
+    """(seed, wall start) of the episode being driven, for :meth:`partial_result`."""
+
     def __init__(self, stack: Stack | None = None):
         super().__init__('drive')
         self.stack = stack
@@ -38,11 +50,45 @@ class DriveClient(Node):
     def _on_status(self, msg: StepStatus) -> None:
         if msg.episode == self.episode:
             self.last_status = msg
+            if self.watch is not None:
+                self.watch.on_status(stamp_to_ns(msg.header.stamp), msg.step, msg.plan_due,
+                                     msg.terminated or msg.truncated, time.monotonic())
 
     def _on_odom(self, msg: Odometry) -> None:
         if self.trajectories:
             p = msg.pose.pose.position
             self.trajectories[-1][1].append((p.x, p.y))
+
+    def watch_stalls(self, timeout: float, lockstep: bool) -> None:
+        """Report a node that stops answering for ``timeout`` s (:class:`LockstepStall` from
+        :meth:`run_episode`): in lockstep the cmd and plan of every tick the bridge waits for, in
+        any mode sim/status itself. 0 = never."""
+        if timeout <= 0:
+            return
+        from geometry_msgs.msg import TwistStamped
+        from nav_msgs.msg import Path as PlanMsg
+
+        self.watch = LockstepWatch(timeout, lockstep)
+        if lockstep:
+            self.create_subscription(TwistStamped, 'cmd',
+                                     lambda m: self.watch.on_answer('cmd', stamp_to_ns(m.header.stamp)), QOS)
+            self.create_subscription(PlanMsg, 'plan',
+                                     lambda m: self.watch.on_answer('plan', stamp_to_ns(m.header.stamp)), QOS)
+
+    def _check_stall(self, now: float) -> None:
+        stall = self.watch.stall(now) if self.watch is not None else None
+        if stall is None:
+            return
+        pubs = sorted({i.node_name for i in self.get_publishers_info_by_topic(self._resolve(stall.topic))})
+        raise LockstepStall(describe(stall, pubs, self.stack.pids() if self.stack is not None else {}))
+
+    def partial_result(self, end_reason: str) -> EpisodeResult | None:
+        """The episode being driven as far as it got (its last status), ended by ``end_reason``."""
+        s = self.last_status
+        if s is None or self.current is None:
+            return None
+        r = EpisodeResult.from_status(s, self.current[0], wall_time=time.monotonic() - self.current[1])
+        return dataclasses.replace(r, end_reason=end_reason)
 
     def _spin(self, seconds: float) -> None:
         rclpy.spin_once(self, timeout_sec=seconds)
@@ -88,7 +134,10 @@ class DriveClient(Node):
         self.last_status = None
         self.trajectories.append((f'{scenario} seed {seed}', []))
         t0 = time.monotonic()
+        self.current = (int(seed), t0)
         self.episode = self.reset(scenario, seed)
+        if self.watch is not None:
+            self.watch.start(time.monotonic())
         deadline = t0 + timeout
         next_report = t0 + 5.0
         while True:
@@ -96,7 +145,11 @@ class DriveClient(Node):
             s = self.last_status
             now = time.monotonic()
             if s is not None and (s.terminated or s.truncated):
+                self.current = None
+                if self.watch is not None:
+                    self.watch.stop()
                 return EpisodeResult.from_status(s, seed, wall_time=now - t0)
+            self._check_stall(now)
             if now > deadline:
                 raise TimeoutError(f'episode did not end within {timeout:.0f} s')
             if progress and s is not None and now >= next_report:

@@ -3,7 +3,8 @@
 Each node runs its colcon-installed executable (``install/<pkg>/lib/<pkg>/<node>``) with the
 loopback DDS environment and ``--ros-args`` parameters; its output goes to a log file. A node that
 exits while the stack runs is reported with the end of its log (:class:`NodeDied`). ``stop()``
-sends SIGINT, then SIGTERM, then SIGKILL, each after a grace period.
+sends SIGINT, then SIGTERM, then SIGKILL, each after a grace period (with a SIGCONT, so that a
+node stopped by SIGSTOP handles them too); a node stopped by a signal exits 130 / 143.
 """
 from __future__ import annotations
 
@@ -143,6 +144,8 @@ class Stack:
             for p in alive:
                 try:
                     os.killpg(p.pid, sig)
+                    if sig != signal.SIGKILL:  # a stopped (SIGSTOP) node handles it once continued
+                        os.killpg(p.pid, signal.SIGCONT)
                 except ProcessLookupError:
                     pass
             deadline = time.monotonic() + grace

@@ -1,17 +1,14 @@
 """The executable main() of every node: build it, spin it, shut down cleanly (STYLE.md tier 3)."""
 from __future__ import annotations
 
-import signal
 import sys
+from pathlib import Path
 from typing import Callable
 
+from .graceful_stop import run_entry, stop_line, stop_signal
 
-#: Period (s) of the no-op timer that lets a quiet node notice SIGTERM.
+#: Period (s) of the no-op timer that lets a quiet node notice a signal.
 SIGNAL_WAKEUP_PERIOD = 0.25
-
-
-def _sigterm_as_interrupt(signum, frame):  # noqa: ARG001
-    raise KeyboardInterrupt
 
 
 def spin_node(make_node: Callable[[], object], args=None, executor: str = 'single',
@@ -23,14 +20,20 @@ def spin_node(make_node: Callable[[], object], args=None, executor: str = 'singl
     rclpy.experimental.EventsExecutor was measured and is not offered: in rclpy 7.1.6 it did not
     answer a service call and lost lockstep messages (the bridge timed out on every tick).
 
-    SIGTERM is handled like Ctrl-C so that supervisors can stop a node gracefully (nodes that
-    own files, such as the bag recorder, close them in ``destroy_node``).
+    SIGINT and SIGTERM stop the node (:func:`i2d_common.graceful_stop.entry_point`'s policy):
+    ``destroy_node`` runs (nodes that own files, such as the bag recorder, close them there), one
+    line ``<executable>: stopped on SIGTERM`` goes to stderr, and the exit code is 130 / 143.
     """
+    prog = Path(sys.argv[0]).name or 'node'
+    return run_entry(prog, lambda: _spin(make_node, args, executor, num_threads, prog))
+
+
+def _spin(make_node, args, executor: str, num_threads: int, prog: str) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
+    # after run_entry's handlers: rclpy's own (SIGINT and SIGTERM) shut the context down, then call them
     rclpy.init(args=sys.argv if args is None else args)
-    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     node = None
     code = 0
     try:
@@ -42,14 +45,17 @@ def spin_node(make_node: Callable[[], object], args=None, executor: str = 'singl
             ex = SingleThreadedExecutor()
         else:
             raise ValueError(f"executor must be 'single' or 'multi', got {executor!r}")
-        # Python runs the SIGTERM handler only when the executor returns to Python: a node with
-        # no traffic would never see it. A cheap periodic wake-up bounds the delay to 0.25 s.
+        # Python runs a signal handler only when the executor returns to Python: a node with no
+        # traffic would see it late. A cheap periodic wake-up bounds the delay to 0.25 s.
         node.create_timer(SIGNAL_WAKEUP_PERIOD, lambda: None)
         ex.add_node(node)
         ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        print(stop_line(prog), file=sys.stderr, flush=True)
     except Exception as exc:  # a node that cannot start says why and exits non-zero
+        if stop_signal() is not None:  # an error the stop caused (a call on the shut-down context)
+            print(stop_line(prog, f' ({type(exc).__name__} on the way down)'), file=sys.stderr, flush=True)
+            return code
         print(f'[{getattr(node, "get_name", lambda: "node")()}] fatal: {exc}', file=sys.stderr)
         code = 1
         if node is None:
