@@ -116,6 +116,41 @@ def test_hz_measures_a_20_hz_publisher(ctx):
     assert re.match(r'^\tmin: [0-9.]+s max: [0-9.]+s std dev: [0-9.]+s window: \d+$', last), out
 
 
+@pytest.mark.parametrize('sig', ['SIGINT', 'SIGTERM'])
+def test_echo_until_a_signal_stops_with_one_line_and_128_plus_it(ctx, sig):
+    """`topic echo` runs until Ctrl-C: once it printed a message, the signal ends it (one line, 130 / 143)."""
+    import signal
+    import threading
+
+    node = rclpy.create_node('topic_tool_test_pub', context=ctx)
+    node.create_timer(0.1, status_publisher(node))
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    proc = subprocess.Popen([sys.executable, '-m', 'i2d_bringup.topic_tool', 'echo', 'sim/status'],
+                            env=ros_environment(DOMAIN), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, '')), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 30
+        while '---\n' not in lines and proc.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+        assert '---\n' in lines, ''.join(lines)
+        proc.send_signal(getattr(signal, sig))
+        while proc.poll() is None and time.monotonic() < deadline + 10:
+            executor.spin_once(timeout_sec=0.01)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+    reader.join(5)
+    assert proc.returncode == 128 + getattr(signal, sig), err
+    assert err.strip().splitlines()[-1] == f'topic: stopped on {sig}' and 'Traceback' not in err, err
+
+
 # -- ROS-free parts -------------------------------------------------------------------------------
 def test_format_message_truncates_long_arrays_like_ros2():
     img = Image(height=2, width=100, encoding='rgb8', step=300, data=bytes(range(200)) * 3)

@@ -12,7 +12,7 @@ by name (``pkg/msg/Name`` -> ``pkg.msg.Name``).
 
 Exit status: 0 on success; 1 when the topic never appeared, no message (echo) or fewer than two
 (hz) arrived before the timeout/duration, or the type cannot be imported; 2 for bad arguments.
-Ctrl-C ends any subcommand with status 0.
+Ctrl-C (SIGINT) or SIGTERM ends any subcommand with one line and status 130 / 143.
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ import time
 from collections import deque
 from typing import Any, Callable, Iterable
 
+from i2d_common.graceful_stop import entry_point
 from i2d_common.msgtypes import import_message_type
 
 #: Elements of an array (and characters of a string) printed before '...' (as ros2 topic echo).
@@ -367,13 +368,12 @@ def _window(text: str) -> int:
     return value
 
 
+@entry_point('topic')
 def main(argv: Iterable[str] | None = None) -> int:
     args = build_parser().parse_args(None if argv is None else list(argv))
     from i2d_common.dds import apply_to_process
 
     apply_to_process()  # loopback-only DDS, the caller's ROS_DOMAIN_ID kept
-    from rclpy.executors import ExternalShutdownException
-
     session = None
     try:
         session = _Session()
@@ -381,8 +381,6 @@ def main(argv: Iterable[str] | None = None) -> int:
     except ValueError as exc:
         print(f'topic {args.command}: {exc}', file=sys.stderr)
         return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
     finally:
         if session is not None:
             session.close()
