@@ -243,6 +243,43 @@ def test_corrupt_or_foreign_checkpoints_are_refused_clearly(tmp_path):
     assert sb.main(['evaluate', str(bad)]) == 2
 
 
+def test_sigterm_stops_the_command_with_one_line_143_and_a_checkpoint_that_resumes(tmp_path):
+    """`train_sb3 train` as a process: SIGTERM while it learns -> one line, exit 143, no traceback;
+    the checkpoint loads and `--resume` continues it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / 'run'
+    args = ['train', '--out', str(out), '--algo', 'ppo', '--action-space', 'discrete', '--scenarios', 'test_traffic',
+            '--envs', '2', '--image-size', *map(str, SIZE), '--context-length', str(P), '--eval-every', '0',
+            '--no-eval-at-start', '--log-every', '8', '--device', 'cpu', '--threads', '1',
+            '--n-steps', '16', '--batch-size', '16', '--n-epochs', '1']
+    proc = subprocess.Popen([sys.executable, '-m', 'i2d_policy.sb3_baselines', *args, '--steps', '100000'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS='1'))
+    lines, deadline = [], time.monotonic() + 180
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if '/100000 steps' in line or not line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    rest, _ = proc.communicate(timeout=120)
+    text = ''.join(lines) + rest
+    assert proc.returncode == 143, text
+    assert 'Traceback' not in text, text
+    stops = [ln for ln in text.splitlines() if 'stopped on' in ln]
+    assert len(stops) == 1 and stops[0].startswith('train_sb3: stopped on SIGTERM at '), text
+    data, _ = sb.load_checkpoint(out / 'checkpoint.pt')
+    done = int(data['num_timesteps'])
+    assert done % 32 == 0   # PPO: the start of the rollout in progress (16 steps x 2 envs)
+    assert sb.main([*args, '--steps', str(done + 32), '--resume']) == 0
+    assert int(sb.load_checkpoint(out / 'checkpoint.pt')[0]['num_timesteps']) == done + 32
+
+
 class _Boom:
     def __reduce__(self):
         return (print, ('unpickled!',))

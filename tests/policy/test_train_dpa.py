@@ -92,6 +92,42 @@ def test_a_stop_request_ends_after_the_iteration_with_a_checkpoint_and_resume_is
     assert rows(stopped) == rows(straight) and digest(stopped) == digest(straight)
 
 
+def test_ctrl_c_stops_the_process_after_its_iteration_with_one_line_130_and_a_checkpoint_that_resumes(tmp_path):
+    """The command as a process: SIGINT while it trains -> the iteration finishes, the checkpoint is
+    written, one line names the signal, exit 130, no traceback; the checkpoint loads and resumes."""
+    import signal
+    import sys
+    import time
+
+    out = tmp_path / 'sigint'
+    proc = subprocess.Popen([sys.executable, '-m', 'i2d_policy.train_dpa',
+                             *tiny_args(out, '--run.iterations', 1000, '--run.checkpoint_every', 0,
+                                        '--run.eval_episodes', 0, '--run.threads', 1)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS='1'))
+    lines, deadline = [], time.monotonic() + 180
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if line.startswith('it ') or not line:
+            break
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=120)
+    text = ''.join(lines) + rest
+    assert proc.returncode == 130, text
+    assert 'Traceback' not in text, text
+    stops = [ln for ln in text.splitlines() if 'stopped on' in ln]
+    assert len(stops) == 1 and stops[0].startswith('train_dpa: stopped on SIGINT after iteration '), text
+    done = torch.load(out / CKPT_NAME, weights_only=True)['extra']['iteration']
+    assert stops[0].startswith(f'train_dpa: stopped on SIGINT after iteration {done}:')
+    assert len(rows(out)) == done
+    print(f'train_dpa stopped {time.monotonic() - t0:.1f} s after SIGINT, at iteration {done}')
+    main(['--run.out_dir', str(out), '--run.resume', 'auto', '--run.iterations', str(done + 1)])
+    assert torch.load(out / CKPT_NAME, weights_only=True)['extra']['iteration'] == done + 1
+    assert [int(r['iteration']) for r in rows(out)] == list(range(1, done + 2))
+
+
 def test_resume_refuses_a_corrupt_or_foreign_checkpoint(tmp_path, capsys):
     bad = tmp_path / 'bad.pt'
     bad.write_bytes(b'not a checkpoint at all')

@@ -151,8 +151,11 @@ def test_sigterm_stops_with_a_checkpoint_and_resume_continues(bags, tmp_path):
     proc.send_signal(signal.SIGTERM)
     rest, _ = proc.communicate(timeout=120)
     text = ''.join(lines) + rest
-    assert proc.returncode == 0, text
-    assert 'stopped on SIGTERM' in text
+    assert proc.returncode == 143, text
+    assert 'Traceback' not in text, text
+    assert [ln for ln in text.splitlines() if 'stopped on' in ln] == [
+        f'train_world_model: stopped on SIGTERM at step {torch.load(out / "train_state.pt", weights_only=True)["step"]}; '
+        'continue with --resume'], text
     step = torch.load(out / 'train_state.pt', weights_only=True)['step']
     assert step >= 2  # the step it was in, not the last periodic checkpoint (none was due)
     assert DiffDreamer.load(out / 'model.pt').checkpoint_extra['step'] == step

@@ -75,7 +75,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from i2d_common.atomic import atomic_torch_save, atomic_write
 from i2d_common.device import resolve_device
-from i2d_common.graceful_stop import GracefulStop
+from i2d_common.graceful_stop import GracefulStop, entry_point
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 
 from .actions import DEFAULT_ACTION_SPACE, ActionSpace
@@ -916,7 +916,7 @@ def train(cfg: BaselineConfig, out: str | Path, resume: bool = False, log: Calla
             stopped = stop.requested
             saved = run.checkpoint(at_rollout_start=stopped)
             if stopped:
-                log(f'stopped by {stop.name} at {model.num_timesteps} online steps; checkpoint at {saved} '
+                log(f'train_sb3: stopped on {stop.name} at {model.num_timesteps} online steps; checkpoint at {saved} '
                     f'(PPO: the start of the rollout in progress): continue with --resume')
             elif int(model.num_timesteps) not in run.evaluated_at:
                 run.evaluate()
@@ -1069,7 +1069,10 @@ def _main_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+@entry_point('train_sb3')
 def main(argv: list[str] | None = None) -> int:
+    """Exit codes: 0 done, 2 a usage / setup error, 130 / 143 stopped by SIGINT / SIGTERM (train: with
+    a checkpoint to --resume)."""
     args = _build_parser().parse_args(argv)
     try:
         return _main_train(args) if args.command == 'train' else _main_evaluate(args)

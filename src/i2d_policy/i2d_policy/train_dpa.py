@@ -68,6 +68,7 @@ import torch.distributed as dist
 from torch import nn
 
 from i2d_common.atomic import atomic_write
+from i2d_common.graceful_stop import GracefulStop, entry_point
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 
 from .ddim import DiffusionConfig
@@ -997,7 +998,8 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             save_checkpoint(iteration)
         if stop_now:
             stopped_at = iteration
-            log(f'stopped on request after iteration {iteration}: checkpoint written; continue with '
+            log(f'train_dpa: stopped on {getattr(stop_request, "name", "") or "request"} after iteration '
+                f'{iteration}: checkpoint written; continue with '
                 f'--run.out_dir {out_dir} --run.resume auto')
             break
 
@@ -1028,13 +1030,14 @@ def train(cfg: TrainConfig, stop_request: Any = None,
     return summary
 
 
-def main(argv: list[str] | None = None) -> None:
+@entry_point('train_dpa')
+def main(argv: list[str] | None = None) -> int:
+    """Train; Ctrl-C / SIGTERM stops after the current iteration with a checkpoint (resume with
+    --run.resume auto) and exit code 130 / 143; a second signal stops at once."""
     cfg, print_only = resolve_config(argv)
     if print_only:
         print(json.dumps(cfg.to_dict(), indent=2))
-        return
-    from i2d_common.graceful_stop import GracefulStop
-
+        return 0
     try:
         with GracefulStop() as stop_request:  # Ctrl-C / SIGTERM: stop after this iteration, with a checkpoint
             train(cfg, stop_request)
@@ -1045,7 +1048,8 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+    return 0
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

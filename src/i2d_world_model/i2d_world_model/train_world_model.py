@@ -54,6 +54,7 @@ from .world_model import DiffDreamer, WorldModelBase
 MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel}
 
 from i2d_common.atomic import atomic_torch_save, atomic_write
+from i2d_common.graceful_stop import GracefulStop, entry_point
 
 
 @dataclass
@@ -385,11 +386,10 @@ def _override(cfg, flag: str, section: str, **values):
         raise SystemExit(f'train_world_model: {flag}: {exc}') from exc
 
 
+@entry_point('train_world_model')
 def main(argv=None) -> int:
     """Train; Ctrl-C or SIGTERM stops at the end of the current step with a checkpoint (resume with
-    --resume); a second signal stops at once."""
-    from i2d_common.graceful_stop import GracefulStop
-
+    --resume) and exit code 130 / 143; a second signal stops at once."""
     args = parse_args(argv)
     with GracefulStop() as stop_request:
         return _train(args, stop_request)
