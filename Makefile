@@ -8,7 +8,7 @@ setup:
 	bash scripts/setup.sh
 
 run: setup
-	scripts/in_env.sh drive --scenario $(SCENARIO) --episodes $(EPISODES) --record runs/bags/drive-$$(date +%Y%m%d-%H%M%S)
+	scripts/in_env.sh drive --scenario $(SCENARIO) --episodes $(EPISODES) --imagine --record runs/bags/drive-$$(date +%Y%m%d-%H%M%S)
 
 test: setup
 	scripts/in_env.sh python -m pytest tests -q

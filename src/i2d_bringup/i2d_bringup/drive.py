@@ -22,6 +22,13 @@ on (``--camera-size`` overrides it; a mismatch then fails at the planner's start
 
 Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` and ``<run-dir>/trajectories.png``
 keep them.
+
+``--imagine`` (``make run`` sets it) starts the ``diffdreamer`` node as one more process of the
+graph (the shipped world model, or ``--world-model PATH``), keeps the last episode's policy-step
+frames and plans, and after the last episode asks ``world_model/imagine`` for four futures of the
+point H policy steps before that episode's end: constant left, straight, constant right and the
+plan the planner chose there. ``<run-dir>/imagined.png`` shows them under the frames that were
+recorded, ``imagined.json`` their plans, predicted rewards and pixel errors (``imagined.py``).
 """
 from __future__ import annotations
 
@@ -114,6 +121,13 @@ def parse_args(argv=None) -> argparse.Namespace:
                         'straight line held for a few plans, seeded by --seed; for world-model data)')
     p.add_argument('--explore-steps', type=int, nargs=2, metavar=('MIN', 'MAX'), default=None,
                    help='--explore: plans an excursion lasts, drawn in [MIN, MAX] (default: RulePlannerConfig)')
+    p.add_argument('--imagine', action='store_true',
+                   help="also start the world model (diffdreamer) and write <run-dir>/imagined.png: its futures "
+                        "for left / straight / right / the planner's plan, H policy steps before the last "
+                        "episode's end, beside the recorded frames")
+    p.add_argument('--world-model', type=Path, default=None, metavar='PATH',
+                   help='--imagine: the DiffDreamer checkpoint (DiffDreamer.save); default: the shipped one, '
+                        'share/i2d_world_model/models/diffdreamer_default.pt')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
@@ -163,7 +177,30 @@ def parse_args(argv=None) -> argparse.Namespace:
                 args.camera_size = list(checkpoint_image_size(args.checkpoint))
             except ValueError as exc:
                 p.error(f'--checkpoint: {exc}')
+    args.world_model_config = None
+    if args.world_model is not None and not args.imagine:
+        p.error('--world-model applies to --imagine only')
+    if args.imagine:
+        try:
+            args.world_model_config = world_model_config(args.world_model)
+        except (OSError, ValueError, RuntimeError) as exc:   # missing, corrupt (CheckpointError), unreadable config
+            p.error(f'--imagine: {exc}')
+        if args.camera_size is None:   # no planner fixes the frame size: take the world model's
+            args.camera_size = [args.world_model_config.image_width, args.world_model_config.image_height]
     return args
+
+
+def world_model_config(path: Path | None):
+    """The WorldModelConfig of the world model --imagine serves (``path``, else the shipped one the
+    diffdreamer node loads by default), read as the node reads it (torch.load(weights_only=True))."""
+    from i2d_world_model.checkpoint import read_checkpoint
+    from i2d_world_model.diffdreamer_node import shipped_checkpoint
+
+    where = Path(path) if path is not None else shipped_checkpoint()
+    if not where.is_file():
+        raise FileNotFoundError(f'world model {where} not found' + (
+            '' if path is not None else ' (the shipped one: run `make setup`, or give --world-model PATH)'))
+    return read_checkpoint(where, 'diffdreamer')['config']
 
 
 def planner_spec(args) -> NodeSpec:
@@ -201,6 +238,11 @@ def stack_specs(args) -> list[NodeSpec]:
         NodeSpec('i2d_control', 'pid_follower',
                  parameters={'use_sim_time': True, 'lockstep': args.mode == 'lockstep'}),
     ]
+    if getattr(args, 'imagine', False):
+        wm: dict[str, object] = {}
+        if args.world_model is not None:   # else the node serves the shipped world model
+            wm['checkpoint'] = str(Path(args.world_model).resolve())
+        specs.append(NodeSpec('i2d_world_model', 'diffdreamer', parameters=wm))
     if args.record is not None:
         specs.append(NodeSpec('i2d_sim_bridge', 'bag_recorder', parameters={
             'output': str(args.record), 'storage': args.storage,
@@ -217,6 +259,8 @@ def expected_subscriptions(args) -> list[tuple[str, str]]:
         pairs += [('camera/image_raw', 'dpa_policy'), ('sim/status', 'dpa_policy')]
     else:
         pairs += [('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')]
+    if getattr(args, 'imagine', False):   # the frames and plans of imagined.png, from the first tick on
+        pairs += [('camera/image_raw', 'drive'), ('plan', 'drive')]
     if args.record is not None:
         pairs += [(t, 'bag_recorder') for t in args.record_topics]
     return pairs
@@ -249,6 +293,31 @@ def plot_trajectories(path: Path, scenario: str, trajectories, results) -> None:
     draw_paths(RoadLines.from_scenario(scenario), paths, title=f'{scenario}: ego paths (odom)', out=path)
 
 
+def write_imagined(client, args, run_dir: Path, result) -> None:
+    """``imagined.png`` / ``imagined.json`` of --imagine, through the diffdreamer node; a failure of
+    the picture (not of a node) is reported and costs the run nothing else."""
+    from .drive_client import imagine_end_of_episode
+
+    wmc = args.world_model_config
+    name = 'shipped world model' if args.world_model is None else f'world model {Path(args.world_model).name}'
+    planner = 'DPA' if args.planner == 'dpa' else 'rule planner'
+    title = (f'{args.scenario} seed {result.seed}, {planner}: {name} ({wmc.image_width}x{wmc.image_height}, '
+             f'P+1 = {wmc.context_frames}, H = {wmc.horizon}); episode end: {result.end_reason}')
+    t0 = time.monotonic()
+    try:
+        summary = imagine_end_of_episode(client, run_dir, (wmc.image_height, wmc.image_width), wmc.past_frames,
+                                         wmc.horizon, args.seed, title, planner_label=planner,
+                                         timeout=args.connect_timeout)
+    except (ValueError, TimeoutError, RuntimeError) as exc:
+        if isinstance(exc, NodeDied):
+            raise
+        print(f'drive: imagined.png not written: {type(exc).__name__}: {exc}', file=sys.stderr)
+        return
+    failed = [r['label'] for r in summary['rows'] if 'error' in r]
+    print(f'drive: imagined futures in {run_dir / "imagined.png"} ({len(summary["rows"])} imagine requests, '
+          f'{time.monotonic() - t0:.1f} s' + (f'; failed: {failed}' if failed else '') + ')', flush=True)
+
+
 @entry_point('drive')
 def main(argv=None) -> int:
     args = parse_args(argv)
@@ -268,7 +337,8 @@ def main(argv=None) -> int:
     print(f'drive: ROS_DOMAIN_ID={domain}, logs in {run_dir / "logs"}', flush=True)
     stack.start()
     rclpy.init()
-    client = DriveClient(stack)
+    wmc = args.world_model_config
+    client = DriveClient(stack, keep_steps=0 if wmc is None else wmc.past_frames + 1 + wmc.horizon)
     client.watch_stalls(args.stall_timeout, args.mode == 'lockstep')
     code = 0
     results = []
@@ -294,6 +364,8 @@ def main(argv=None) -> int:
                 print(f'drive: {driven_steps} policy steps driven (--max-policy-steps {args.max_policy_steps}): '
                       f'no further episode', flush=True)
                 break
+        if wmc is not None and results:
+            write_imagined(client, args, run_dir, results[-1])
     except (KeyboardInterrupt, ExternalShutdownException):
         # Ctrl-C / SIGTERM: rclpy's signal handler shuts the context down, so a spin raises
         # ExternalShutdownException or the entry point's StopSignal; both are a normal stop.

@@ -1,23 +1,35 @@
-"""The in-process ROS side of ``drive``: waits for the graph, resets episodes, follows sim/status."""
+"""The in-process ROS side of ``drive``: waits for the graph, resets episodes, follows sim/status;
+with ``keep_steps`` (``drive --imagine``) also keeps the last episode's policy-step frames and plans
+and asks the ``diffdreamer`` node for the futures of ``imagined.png`` (:func:`imagine_end_of_episode`)."""
 from __future__ import annotations
 
 import dataclasses
 import time
 from pathlib import Path
 
+import numpy as np
 import rclpy
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import Odometry, Path as PathMsg
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
 
+from i2d_common.image import image_to_numpy, numpy_to_image
 from i2d_common.stamps import stamp_to_ns
 from i2d_interfaces.msg import StepStatus
-from i2d_interfaces.srv import ResetEpisode
+from i2d_interfaces.srv import ImagineFutures, ResetEpisode
 from i2d_sim_bridge.metrics import EpisodeResult
 from i2d_sim_bridge.sim_bridge_node import NOT_READY
 
+from i2d_policy.actions import waypoints_to_path
+
+from . import imagined
 from .processes import Stack
 from .stall import LockstepWatch, describe
+
+IMAGINE_SERVICE = 'world_model/imagine'
+"""The diffdreamer node's service (i2d_world_model.diffdreamer_node.SERVICE, not imported: torch)."""
 
 QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                  depth=50, durability=DurabilityPolicy.VOLATILE)
@@ -37,7 +49,10 @@ class DriveClient(Node):
     current: tuple[int, float] | None = None
     """(seed, wall start) of the episode being driven, for :meth:`partial_result`."""
 
-    def __init__(self, stack: Stack | None = None):
+    def __init__(self, stack: Stack | None = None, keep_steps: int = 0):
+        """``keep_steps`` > 0: also subscribe camera/image_raw and plan and keep that many of the
+        last policy steps of the episode being driven (:class:`imagined.StepFrames`), and be a
+        client of the world model's imagine service."""
         super().__init__('drive')
         self.stack = stack
         self.reset_client = self.create_client(ResetEpisode, 'sim/reset')
@@ -46,6 +61,16 @@ class DriveClient(Node):
         self.episode = 0
         self.last_status: StepStatus | None = None
         self.trajectories: list[tuple[str, list[tuple[float, float]]]] = []
+        self.steps: imagined.StepFrames | None = None
+        self.imagine_client = None
+        self._steps_episode: int | None = None
+        if keep_steps > 0:
+            self.steps = imagined.StepFrames(keep_steps)
+            self.create_subscription(Image, 'camera/image_raw',
+                                     lambda m: self.steps.on_frame(stamp_to_ns(m.header.stamp), m), QOS)
+            self.create_subscription(PathMsg, 'plan',
+                                     lambda m: self.steps.on_plan(stamp_to_ns(m.header.stamp), m), QOS)
+            self.imagine_client = self.create_client(ImagineFutures, IMAGINE_SERVICE)
 
     def _on_status(self, msg: StepStatus) -> None:
         if msg.episode == self.episode:
@@ -53,6 +78,14 @@ class DriveClient(Node):
             if self.watch is not None:
                 self.watch.on_status(stamp_to_ns(msg.header.stamp), msg.step, msg.plan_due,
                                      msg.terminated or msg.truncated, time.monotonic())
+        if self.steps is not None:
+            # by the status's own episode id: the new episode's first statuses may arrive before
+            # sim/reset's answer says its id
+            if msg.episode != self._steps_episode:
+                self.steps.reset()
+                self._steps_episode = msg.episode
+            self.steps.on_status(stamp_to_ns(msg.header.stamp), msg.step, msg.plan_due,
+                                 msg.terminated or msg.truncated)
 
     def _on_odom(self, msg: Odometry) -> None:
         if self.trajectories:
@@ -103,14 +136,17 @@ class DriveClient(Node):
             self._spin(0.05)
             missing = [(t, n) for t, n in pairs if n not in {
                 i.node_name for i in self.get_subscriptions_info_by_topic(self._resolve(t))}]
-            if not missing and self.reset_client.service_is_ready():
+            if not missing and self.reset_client.service_is_ready() and (
+                    self.imagine_client is None or self.imagine_client.service_is_ready()):
                 # Endpoints are in the graph; give the last matches one announcement period.
                 settle = time.monotonic() + 0.5
                 while time.monotonic() < settle:
                     self._spin(0.05)
                 return
+        imagine = ('' if self.imagine_client is None else
+                   f', {IMAGINE_SERVICE} ready: {self.imagine_client.service_is_ready()}')
         raise GraphTimeout(f'graph not connected after {timeout:.0f} s; missing subscriptions '
-                           f'{missing}, sim/reset ready: {self.reset_client.service_is_ready()}')
+                           f'{missing}, sim/reset ready: {self.reset_client.service_is_ready()}{imagine}')
 
     def _resolve(self, topic: str) -> str:
         return self.resolve_topic_name(topic)
@@ -160,6 +196,21 @@ class DriveClient(Node):
                 print(f'  step {s.step}: route {100 * s.route_completion:.1f}% '
                       f'return {s.episode_return:.1f} ({rate:.0f} ticks/s, ETA {eta:.0f} s)', flush=True)
 
+    def imagine(self, context: list, trajectory: PathMsg, seed: int, timeout: float) -> ImagineFutures.Response:
+        """One world_model/imagine call (context: P + 1 sensor_msgs/Image, oldest first)."""
+        deadline = time.monotonic() + timeout
+        while not self.imagine_client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{IMAGINE_SERVICE} is not served')
+            self._spin(0.05)
+        req = ImagineFutures.Request(context=list(context), trajectory=trajectory, seed=int(seed))
+        fut = self.imagine_client.call_async(req)
+        while not fut.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{IMAGINE_SERVICE} did not answer within {timeout:.0f} s')
+            self._spin(0.05)
+        return fut.result()
+
     def plot_trajectories(self, path: Path) -> None:
         import matplotlib
         matplotlib.use('Agg')
@@ -178,3 +229,54 @@ class DriveClient(Node):
         fig.tight_layout()
         fig.savefig(path, dpi=100)
         plt.close(fig)
+
+
+def imagine_end_of_episode(client: DriveClient, out_dir: Path, model_size: tuple[int, int], past_frames: int,
+                           horizon: int, seed: int, title: str, planner_label: str = 'planner',
+                           timeout: float = 60.0) -> dict:
+    """``imagined.png`` + ``imagined.json`` in ``out_dir`` from the steps the client kept: the point
+    H policy steps before the end of the last episode (:func:`imagined.choose_point`), four imagine
+    requests through the graph (left, straight, right, the planner's plan; one seed), the picture.
+    ``model_size``: (height, width) of the world model's frames (recorded frames of another size are
+    resized for the request). Returns the summary written to imagined.json; ValueError if nothing
+    was kept, TimeoutError if the service does not answer."""
+    deadline = time.monotonic() + 2.0   # the final tick's frame may still be in flight
+    while not client.steps.has_final() and time.monotonic() < deadline:
+        client._spin(0.05)
+    steps = client.steps.steps()
+    point = imagined.choose_point(len(steps), past_frames, horizon)
+    cur = steps[point.t]
+    ctx_msgs = [steps[i].frame for i in point.context]
+    ctx = [image_to_numpy(m, 'rgb8') for m in ctx_msgs]
+    resized = ctx[-1].shape[:2] != tuple(model_size)
+    if resized:
+        ctx_msgs = [numpy_to_image(imagined.resize(f, model_size), 'rgb8', m.header) for f, m in zip(ctx, ctx_msgs)]
+    future = [image_to_numpy(steps[i].frame, 'rgb8') for i in point.future]
+    planner_wp = None
+    if cur.plan is not None and len(cur.plan.poses) == horizon:
+        planner_wp = np.array([[p.pose.position.x, p.pose.position.y] for p in cur.plan.poses])
+    rows = imagined.plan_rows(horizon, planner_wp, planner_label)
+    header = Header(stamp=cur.frame.header.stamp, frame_id='base_link')
+    for row in rows:   # one request per plan, the planner's own plan sent as it was published
+        traj = cur.plan if row.planner else waypoints_to_path(row.waypoints, header)
+        resp = client.imagine(ctx_msgs, traj, seed, timeout)
+        if resp.success:
+            row.frames = np.stack([image_to_numpy(m, 'rgb8') for m in resp.frames])
+            row.rewards = [float(r) for r in resp.rewards]
+        else:
+            row.error = resp.message
+    notes = []
+    if len(set(point.context)) < len(point.context):
+        notes.append("context padded with the episode's first frame")
+    if len(point.future) < horizon:
+        notes.append(f'the episode ended {len(point.future)} steps later')
+    if resized:
+        notes.append(f'frames resized to {model_size[1]}x{model_size[0]}')
+    full_title = (f'{title}\npolicy step t at tick {cur.tick}, {len(point.future)} steps before the end; '
+                  f'same seed {seed} in every row' + ''.join(f'; {n}' for n in notes))
+    ends = bool(point.future) and steps[point.future[-1]].final
+    imagined.draw(out_dir / 'imagined.png', ctx, future, rows, full_title, horizon, ends_episode=ends)
+    info = {'tick': cur.tick, 'stamp_ns': cur.stamp, 'seed': int(seed),
+            'context_ticks': [steps[i].tick for i in point.context],
+            'future_ticks': [steps[i].tick for i in point.future], 'notes': notes}
+    return imagined.write_summary(out_dir / 'imagined.json', info, rows, future)
