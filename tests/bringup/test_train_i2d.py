@@ -294,6 +294,45 @@ def test_a_stop_request_reaches_drive_as_one_sigint(tmp_path):
     assert code == 130 and marker.read_text() == 'SIGINT\n'
 
 
+def test_ctrl_c_while_collecting_stops_drive_and_the_run_with_one_line_and_130(tmp_path):
+    """`train_i2d` as a process, SIGINT while drive collects through the graph: drive stops its nodes
+    (none left), the run stops with one line and exit 130, no traceback; its state loads and resumes."""
+    import signal
+    import time
+
+    out = tmp_path / 'run'
+    proc = subprocess.Popen([sys.executable, '-m', 'i2d_bringup.train_i2d', '--preset', 'tiny', '--run.out_dir', str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            logs = list((out / 'collect').glob('*/drive.log')) if (out / 'collect').is_dir() else []
+            if any('graph connected' in p.read_text(errors='replace') for p in logs):
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.communicate()[0]
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        text, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, text
+    assert 'Traceback' not in text, text
+    stops = [ln for ln in text.splitlines() if 'stopped on' in ln]
+    assert len(stops) == 1 and stops[0].startswith('[train_i2d] stopped on request (SIGINT) in iteration 1'), text
+    left = subprocess.run(['pgrep', '-f', str(out)], capture_output=True, text=True).stdout.split()
+    assert not left, f'processes left running: {left}'
+    drive_log = next((out / 'collect').glob('*/drive.log')).read_text()
+    assert 'drive: stopped on SIGINT' in drive_log, drive_log
+    print(f'train_i2d stopped {time.monotonic() - t0:.1f} s after SIGINT')
+    stop = Stop()
+    stop.requested = True   # resume, and stop again at once: the state loads, the collection is still to do
+    result = T.train_i2d(tiny_config(out), stop, resume=True)
+    assert result['finished'] is False and result['iteration'] == 1 and result['stopped'] == 'before collect'
+
+
 def test_iteration_env_restores_its_own_iteration_only():
     class Env:
         n_envs, obs_shape, action_space = 2, (2, 3, 16, 16), None

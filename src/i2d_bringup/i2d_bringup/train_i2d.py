@@ -72,6 +72,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from i2d_common.atomic import atomic_write
+from i2d_common.graceful_stop import GracefulStop, entry_point
 from i2d_policy.train_dpa import TrainConfig
 from i2d_policy.train_dpa import _leaf_fields as _dpa_leaf_fields, _scalar_parser  # one CLI for both trainers
 
@@ -1276,8 +1277,9 @@ def train_i2d(cfg: I2DConfig, stop_request: Any = None, resume: bool = False,
             run.close_iteration()
     except StageStopped as exc:
         run.save()
-        run.say(f'[train_i2d] stopped on request in iteration {run.iteration} ({exc}); continue with: '
-                f'train_i2d --run.out_dir {run.dir} --resume')
+        why = getattr(stop_request, 'name', '')
+        run.say(f'[train_i2d] stopped on request{f" ({why})" if why else ""} in iteration {run.iteration} ({exc}); '
+                f'continue with: train_i2d --run.out_dir {run.dir} --resume')
         return {'finished': False, 'iteration': run.iteration, 'online_steps': run.state['online_steps'],
                 'stopped': str(exc), 'run_dir': str(run.dir)}
     run.state['finished'] = True
@@ -1288,14 +1290,13 @@ def train_i2d(cfg: I2DConfig, stop_request: Any = None, resume: bool = False,
             'stopped': None, 'run_dir': str(run.dir)}
 
 
+@entry_point('train_i2d')
 def main(argv: list[str] | None = None) -> int:
-    """Exit codes: 0 finished, 130 stopped on request (resumable), 1 an error, 2 a usage error."""
+    """Exit codes: 0 finished, 130 / 143 stopped by SIGINT / SIGTERM (resumable), 1 an error, 2 a usage error."""
     cfg, resume, print_only = resolve_config(argv)
     if print_only:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
-    from i2d_common.graceful_stop import GracefulStop
-
     try:
         with GracefulStop() as stop_request:   # Ctrl-C / SIGTERM: stop at the next safe point
             result = train_i2d(cfg, stop_request, resume=resume)
