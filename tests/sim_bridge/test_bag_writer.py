@@ -151,3 +151,65 @@ def test_threaded_writer_reports_open_errors_in_the_caller(tmp_path):
     (tmp_path / 'taken').mkdir()
     with pytest.raises(BagExistsError):
         ThreadedBagWriter(BagWriter(tmp_path / 'taken'))
+
+
+# -- the .mcap file as MCAP tools read it ----------------------------------------------------------
+@pytest.mark.parametrize('chunk_compression', ['zstd', 'lz4', ''])
+def test_mcap_file_opens_with_mcap_and_decodes_with_mcap_ros2_support(tmp_path, chunk_compression):
+    from mcap_check import check_mcap
+    from rosbags.rosbag2 import Reader
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+
+    from i2d_interfaces.msg import StepStatus
+
+    out = tmp_path / 'bag'
+    defs = MessageDefinitions()
+    big = bytes(i % 251 for i in range(600_000))  # 3 images: more than one 1 MiB chunk
+    with BagWriter(out, 'mcap', chunk_compression=chunk_compression) as bag:
+        bag.add_topic('/chatter', 'std_msgs/msg/String')
+        bag.add_topic('/sim/status', 'i2d_interfaces/msg/StepStatus')
+        bag.add_topic('/camera/image_raw', 'sensor_msgs/msg/Image')
+        for i in range(30):
+            bag.write('/chatter', 1000 + i, serialize_message(String(data=f'm{i}')))
+            bag.write('/sim/status', 1000 + i, serialize_message(StepStatus(step=i, reward=0.5)))
+        for i in range(3):
+            bag.write('/camera/image_raw', 2000 + i, serialize_message(Image(
+                height=500, width=400, encoding='rgb8', step=1200, data=big)))
+        bag.add_topic('/late', 'std_msgs/msg/String')  # appears after the last message
+    decoded = check_mcap(out / 'bag.mcap', compression=chunk_compression)
+
+    assert {t: len(m) for t, m in decoded.items()} == \
+        {'/chatter': 30, '/sim/status': 30, '/camera/image_raw': 3, '/late': 0}
+    assert [m.data for _, m in decoded['/chatter']] == [f'm{i}' for i in range(30)]
+    assert [(t, m.step, m.reward) for t, m in decoded['/sim/status']] == \
+        [(1000 + i, i, 0.5) for i in range(30)]
+    assert all(bytes(m.data) == big and (m.height, m.width) == (500, 400)
+               for _, m in decoded['/camera/image_raw'])
+    # schemas and channel type hashes are the definitions the bag was written with
+    from mcap.reader import make_reader
+    with open(out / 'bag.mcap', 'rb') as f:
+        summary = make_reader(f).get_summary()
+    for schema in summary.schemas.values():
+        assert schema.data.decode() == defs.get(schema.name).text
+    with Reader(out) as reader:
+        hashes = {c.topic: c.digest for c in reader.connections}
+    assert {c.topic: c.metadata['topic_type_hash'] for c in summary.channels.values()} == hashes
+    # rosbags reads the same bag, counts included
+    msgs, _ = _read(out)
+    assert {t: len(m) for t, m in msgs.items()} == {t: len(m) for t, m in decoded.items() if m}
+
+
+def test_mcap_bag_without_messages_has_zero_times(tmp_path):
+    from mcap_check import check_mcap
+
+    with BagWriter(tmp_path / 'empty', 'mcap') as bag:
+        bag.add_topic('/chatter', 'std_msgs/msg/String')
+    assert check_mcap(tmp_path / 'empty' / 'empty.mcap') == {'/chatter': []}
+    msgs, _ = _read(tmp_path / 'empty')
+    assert msgs == {}
+
+
+def test_unknown_chunk_compression_is_refused(tmp_path):
+    with pytest.raises(ValueError, match='chunk_compression must be one of'):
+        BagWriter(tmp_path / 'bag', 'mcap', chunk_compression='gzip')

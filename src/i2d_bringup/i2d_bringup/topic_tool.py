@@ -1,10 +1,14 @@
-"""``topic``: a small stand-in for ``ros2 topic list / echo / hz`` (ros2cli is not on PyPI).
+"""``topic``: a small stand-in for ``ros2 topic list / echo / hz`` and ``ros2 bag info``
+(ros2cli and ros2bag are not on PyPI).
 
     topic list [-t]                          topics on the graph (with their types)
     topic echo TOPIC [TYPE] [--count N] [--timeout S]
                                              messages as YAML-like text, '---' after each
     topic hz TOPIC [--window N] [--duration S]
                                              receive rate: average, min/max/std dev of the interval
+    topic bag info BAG                       a recorded bag's topics, types, counts, duration, size
+    topic bag echo BAG TOPIC [-n N]          a recorded topic's messages (images summarised);
+                                             both in :mod:`i2d_bringup.bag_tool`, without DDS
 
 Also ``python -m i2d_bringup.topic_tool ...``. The process applies the stack's loopback DDS
 settings itself (keeping the caller's ROS_DOMAIN_ID). Types are taken from the graph and imported
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import array
+import dataclasses
 import json
 import math
 import os
@@ -40,12 +45,21 @@ def _is_message(value: Any) -> bool:
     return hasattr(type(value), 'get_fields_and_field_types')
 
 
+def _is_rosbags_message(value: Any) -> bool:
+    """A message deserialized by ``rosbags`` (a dataclass with ``__msgtype__``)."""
+    return dataclasses.is_dataclass(value) and hasattr(value, '__msgtype__')
+
+
 def to_plain(value: Any, truncate_length: int = DEFAULT_TRUNCATE) -> Any:
     """A message (or field value) as dicts, lists and scalars; arrays and strings longer than
-    ``truncate_length`` are cut, arrays with a final ``'...'`` element (0 = never cut)."""
+    ``truncate_length`` are cut, arrays with a final ``'...'`` element (0 = never cut).
+    Messages are rclpy's or those ``rosbags`` deserializes (``topic bag echo``)."""
     if _is_message(value):
         return {name: to_plain(getattr(value, name), truncate_length)
                 for name in type(value).get_fields_and_field_types()}
+    if _is_rosbags_message(value):
+        return {f.name: to_plain(getattr(value, f.name), truncate_length)
+                for f in dataclasses.fields(value) if not f.name.startswith('__')}
     if isinstance(value, (bytes, bytearray)):
         if len(value) == 1:  # a single `byte` field
             return value[0]
@@ -344,6 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--period', type=_positive_float, default=1.0,
                    help='seconds between printed statistics (default 1.0)')
     p.set_defaults(handler=cmd_hz)
+
+    from .bag_tool import add_parsers as add_bag_parsers
+
+    add_bag_parsers(sub, _non_negative_int, DEFAULT_TRUNCATE)
     return parser
 
 
@@ -371,6 +389,8 @@ def _window(text: str) -> int:
 @entry_point('topic')
 def main(argv: Iterable[str] | None = None) -> int:
     args = build_parser().parse_args(None if argv is None else list(argv))
+    if not getattr(args, 'needs_ros', True):  # topic bag ...: files only, no DDS
+        return args.handler(args)
     from i2d_common.dds import apply_to_process
 
     apply_to_process()  # loopback-only DDS, the caller's ROS_DOMAIN_ID kept

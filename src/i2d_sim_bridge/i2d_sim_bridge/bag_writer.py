@@ -2,7 +2,10 @@
 
 ``BagWriter`` stores the bytes it is given exactly as they are, under a receive time in
 nanoseconds, with each topic's full message definition and type hash (see :mod:`.msgdefs`), so
-that ``rosbags.highlevel.AnyReader`` reads the bag with no typestore.
+that ``rosbags.highlevel.AnyReader`` reads the bag with no typestore. ``rosbags`` writes the
+rosbag2 side (``metadata.yaml``, the sqlite3 storage); the ``.mcap`` file of an mcap bag is written
+with the ``mcap`` library (:mod:`.mcap_storage`: zstd chunks, CRCs, indexes and summary, the ROS 2
+channel metadata), so that ``mcap``'s readers, ``mcap-ros2-support`` and Foxglove open it too.
 
 Crash safety: a bag for ``<output>`` is written inside ``<output>.partial/`` and moved to
 ``<output>`` only by :meth:`BagWriter.close`. A bag whose writer was never closed (the process was
@@ -25,6 +28,7 @@ import threading
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
+from .mcap_storage import CHUNK_COMPRESSIONS, DEFAULT_CHUNK_COMPRESSION, rosbag2_writer
 from .msgdefs import DefinitionError, MessageDefinitions, hash_of_definition, normalize_msgtype
 
 #: Storage plugin names (as rosbag2 spells them) this writer supports.
@@ -33,8 +37,8 @@ PARTIAL_SUFFIX = '.partial'
 #: rosbag2 metadata format version written (NOTES.md section 3).
 BAG_VERSION = 9
 
-__all__ = ['BAG_VERSION', 'BagExistsError', 'BagWriter', 'DefinitionError', 'PARTIAL_SUFFIX',
-           'STORAGES', 'ThreadedBagWriter', 'partial_path']
+__all__ = ['BAG_VERSION', 'BagExistsError', 'BagWriter', 'CHUNK_COMPRESSIONS', 'DefinitionError',
+           'PARTIAL_SUFFIX', 'STORAGES', 'ThreadedBagWriter', 'partial_path']
 
 
 class BagExistsError(FileExistsError):
@@ -54,10 +58,16 @@ class BagWriter:
     """
 
     def __init__(self, path: str | Path | None = None, storage: str = 'mcap', *,
-                 definitions: MessageDefinitions | None = None):
-        """``path``/``storage`` are used by ``with BagWriter(path) as bag`` (or ``open()``)."""
+                 definitions: MessageDefinitions | None = None,
+                 chunk_compression: str = DEFAULT_CHUNK_COMPRESSION):
+        """``path``/``storage`` are used by ``with BagWriter(path) as bag`` (or ``open()``).
+        ``chunk_compression``: of the mcap chunks, one of ``CHUNK_COMPRESSIONS`` ('' = none)."""
+        if chunk_compression not in CHUNK_COMPRESSIONS:
+            raise ValueError(f'chunk_compression must be one of {CHUNK_COMPRESSIONS}, '
+                             f'got {chunk_compression!r}')
         self._path = None if path is None else Path(path)
         self._storage = storage
+        self._chunk_compression = chunk_compression
         self.definitions = MessageDefinitions() if definitions is None else definitions
         self._writer = None
         self._connections: dict[str, object] = {}
@@ -73,8 +83,6 @@ class BagWriter:
         Raises :class:`BagExistsError` if ``path`` or ``<path>.partial`` exists, ``ValueError``
         for an unknown storage.
         """
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
         if self._writer is not None:
             raise RuntimeError(f'bag {self._final} is open already')
         path = Path(path) if path is not None else self._path
@@ -92,8 +100,7 @@ class BagWriter:
             raise BagExistsError(f'{partial} exists: an unfinished bag of an earlier recording '
                                  f'to {path.name}; move or remove it, or choose another '
                                  'output name')
-        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        writer = Writer(partial / path.name, version=BAG_VERSION, storage_plugin=plugin)
+        writer = rosbag2_writer(partial / path.name, storage, BAG_VERSION, self._chunk_compression)
         writer.open()  # creates partial/ and partial/<name>/
         self._writer, self._path, self._storage, self._final = writer, path, storage, path
         self._connections.clear()
