@@ -1,4 +1,5 @@
-"""sensor_msgs/Image <-> numpy, as cv_bridge does it (cv_bridge is not on PyPI).
+"""sensor_msgs/Image <-> numpy, as cv_bridge does it (ROS 2's cv_bridge is not on PyPI;
+docs/ARCHITECTURE.md, "What is still written by hand").
 
 Only 8-bit encodings are used by the stack (rgb8 camera frames; mono8/bgr8 accepted on input).
 ``msg.data`` is always assigned ``bytes``: assigning a numpy array costs milliseconds per message
