@@ -289,15 +289,17 @@ def test_a_node_that_stops_answering_is_named_not_waited_on(tmp_path, node, topi
 
 def _child_pid(parent: int, node: str) -> int:
     """The pid of drive's child process running ``node`` (read from /proc)."""
-    for stat in Path('/proc').glob('[0-9]*/stat'):
+    for name in os.listdir('/proc'):   # (a glob over /proc fails on a process that exits meanwhile)
+        if not name.isdigit():
+            continue
         try:
-            text = stat.read_text()
-            cmdline = (stat.parent / 'cmdline').read_bytes().split(b'\0')
+            text = Path(f'/proc/{name}/stat').read_text()
+            cmdline = Path(f'/proc/{name}/cmdline').read_bytes().split(b'\0')
         except OSError:
             continue
         ppid = int(text[text.rfind(')') + 2:].split()[1])
         if ppid == parent and any(a.decode(errors='replace').endswith(f'/{node}') for a in cmdline[:3]):
-            return int(stat.parent.name)
+            return int(name)
     raise AssertionError(f'no {node} child of {parent}')
 
 

@@ -168,3 +168,64 @@ def test_ros_evaluation_gives_the_cores_episodes(tmp_path, capsys):
     assert (tmp_path / 'ros' / 'table.md').read_text().count('rule') >= 1
     with pytest.raises(SystemExit):
         main(args + ['--out', str(tmp_path / 'x'), '--ros', '--pictures', '1'])
+
+
+def _children(pid: int) -> list[int]:
+    import os
+
+    out = []
+    for name in os.listdir('/proc'):   # (a glob over /proc fails on a process that exits meanwhile)
+        try:
+            text = open(f'/proc/{name}/stat').read() if name.isdigit() else ''
+        except OSError:
+            continue
+        if text and int(text[text.rfind(')') + 2:].split()[1]) == pid:
+            out.append(int(name))
+    return out
+
+
+def test_ctrl_c_stops_the_command_and_its_workers_with_one_line_and_130_keeping_the_cells_done(tmp_path):
+    """`evaluate --jobs 2` as a process: SIGINT once a cell is done -> the workers stop (none left, no
+    waiting for the cells queued), one line, exit 130, no traceback; episodes.json holds the cells done."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / 'eval'
+    proc = subprocess.Popen([sys.executable, '-m', 'i2d_policy.evaluate', '--planner', 'keep', '--scenarios',
+                             'test_straight', '--seeds', *map(str, range(1, 41)), '--episodes', '1', '--jobs', '2',
+                             '--out', str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS='1'))
+    lines, deadline = [], time.monotonic() + 240
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if line.startswith('[  1/40]') or not line:
+            break
+    workers = _children(proc.pid)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rest, err = proc.communicate(timeout=60)
+    stop_s = time.monotonic() - t0
+    assert proc.returncode == 130, ''.join(lines) + rest + err
+    assert err.strip().splitlines() == ['evaluate: stopped on SIGINT'], err
+    assert stop_s < 30, stop_s
+    def alive(pids):
+        out = []
+        for p in pids:
+            try:
+                if open(f'/proc/{p}/stat').read().rsplit(') ', 1)[1][0] != 'Z':
+                    out.append(p)
+            except OSError:
+                pass
+        return out
+
+    deadline = time.monotonic() + 10   # (the resource tracker leaves once the parent's pipe closes)
+    while alive(workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert workers and not alive(workers), workers
+    data = json.loads((out / 'episodes.json').read_text())
+    done = sum(ln.startswith('[') for ln in ''.join(lines + [rest]).splitlines())
+    assert 1 <= len(data['episodes']) == done < 40
+    print(f'evaluate --jobs 2: exit 130 {stop_s:.1f} s after SIGINT, {done} of 40 cells kept')

@@ -222,3 +222,44 @@ def test_study_plan_warp_runs_on_a_recorded_bag(recorded, capsys):
     warp = next(line for line in out.splitlines() if line.startswith('driven, lag rule'))
     copy = next(line for line in out.splitlines() if line.startswith('nothing (= copy_last)'))
     assert float(warp.split()[-9]) > float(copy.split()[-9])  # k = 1: the warp beats the still frame
+
+
+def test_record_dataset_stopped_by_sigterm_closes_the_bag_and_says_so(tmp_path):
+    """record_dataset as a process, SIGTERM while drive records: drive gets it too (its nodes stop, none
+    left), the bag is closed and readable, record_summary.json marks the run interrupted, one line, 143."""
+    import json
+    import signal
+    import time
+
+    out = tmp_path / 'data'
+    proc = subprocess.Popen([sys.executable, '-m', 'i2d_world_model.record_dataset', '--out', str(out), '--scenarios',
+                             'day_straight', '--seeds', '0', '--episodes', '50'], env=ros_environment(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / '.runs' / 'day_straight_s0' / 'logs' / 'bag_recorder.log'
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and proc.poll() is None:
+            if log.is_file() and 'all topics found' in log.read_text(errors='replace'):
+                break
+            time.sleep(0.2)
+        time.sleep(4.0)   # the graph connects, the first episode starts
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == [
+        f'record_dataset: stopped on SIGTERM while recording day_straight_s0: {out / "day_straight_s0"} holds the '
+        'episodes up to the stop (delete it to record the run again)'], err
+    left = subprocess.run(['pgrep', '-f', str(out)], capture_output=True, text=True).stdout.split()
+    assert not left, f'processes left running: {left}'
+    [entry] = json.loads((out / 'record_summary.json').read_text())
+    assert entry['bag'] == 'day_straight_s0' and entry['interrupted'] and entry['bag_closed']
+    by_episode: dict[int, list[int]] = {}
+    for _st, episode, step, _due, _r in read_raw(out / 'day_straight_s0')[0]:
+        by_episode.setdefault(episode, []).append(step)
+    assert by_episode and all(v == list(range(len(v))) for v in by_episode.values())   # whole ticks
+    bridge_log = (log.parent / 'sim_bridge.log').read_text(errors='replace')
+    assert bridge_log.strip().splitlines()[-1] == 'sim_bridge: stopped on SIGINT', bridge_log[-500:]

@@ -51,6 +51,7 @@ import numpy as np
 import torch
 
 from i2d_common.atomic import atomic_write
+from i2d_common.graceful_stop import entry_point, run_child
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 from i2d_sim_bridge.scenarios import PAPER_SCENARIOS, get_scenario
 
@@ -328,7 +329,6 @@ def run_cell_ros(planner: Planner, scenario: str, eval_seed: int, episodes: int,
     plans depend only on what they observe (``rule``) the episodes equal the core's; a DPA's
     sampler noise is drawn by the node from its own generator, so its episodes are the same starts
     with other noise. Plans are not recorded here (no pictures)."""
-    import subprocess
     import tempfile
 
     if planner.kind not in ('rule', 'dpa'):
@@ -346,7 +346,8 @@ def run_cell_ros(planner: Planner, scenario: str, eval_seed: int, episodes: int,
         from i2d_common.dds import free_domain_id, ros_environment
 
         cmd += ['--domain-id', str(free_domain_id())]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=ros_environment())
+        # a stop (Ctrl-C / SIGTERM) or the timeout reaches drive as one signal: it stops its nodes
+        proc = run_child(cmd, capture_output=True, text=True, timeout=timeout, env=ros_environment())
         metrics = Path(tmp) / 'metrics.json'
         if proc.returncode != 0 or not metrics.is_file():
             raise RuntimeError(f'--ros: drive exited {proc.returncode} for {planner.label} {scenario} seed '
@@ -669,6 +670,11 @@ _WORKER: dict[str, Planner] = {}
 
 
 def _worker_init(specs: list[str], labels: list[str], device: str, threads: int) -> None:
+    import signal
+
+    # a terminal's Ctrl-C reaches the whole process group: only the parent handles it (it stops
+    # the pool; a worker ends on the SIGTERM that sends, quietly)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(threads)
     for spec, label in zip(specs, labels):
         p = build_planner(parse_planner(spec), device=device)
@@ -772,9 +778,16 @@ def evaluate(planners: list[Planner], scenarios: Sequence[str], seeds: Sequence[
                                  initargs=(list(specs), names, device, threads)) as pool:
             futures = {pool.submit(_worker_cell, p.label, sc, seed, episodes, n_envs): c
                        for c, (p, sc, seed) in enumerate(cells)}
-            for fut in as_completed(futures):
-                eps, steps_run, dt = fut.result()
-                finished(futures[fut], eps, steps_run, dt)
+            try:
+                for fut in as_completed(futures):
+                    eps, steps_run, dt = fut.result()
+                    finished(futures[fut], eps, steps_run, dt)
+            except KeyboardInterrupt:   # Ctrl-C / SIGTERM: episodes.json keeps the cells finished
+                workers = list((getattr(pool, '_processes', None) or {}).values())   # (shutdown forgets them)
+                for proc in workers:   # the cells running: no waiting for them
+                    proc.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
     all_eps = [e for c in sorted(results) for e in results[c]]
     if videos_skipped:
         log('evaluate: --video skipped: PIL (Pillow) is not installed')
@@ -809,6 +822,7 @@ def write_episodes(path: Path, eps: list[CellEpisode], meta: dict[str, Any], row
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
+@entry_point('evaluate')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog='evaluate', description=__doc__.split('\n\n')[0],
                                  epilog='Planner specs: dpa[:PATH][:eta=E], sb3:PATH, keep, rule, '

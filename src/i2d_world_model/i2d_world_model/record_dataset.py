@@ -9,6 +9,10 @@ Each run calls the `drive` entry script (`python -m i2d_bringup.drive`) with `--
 already is kept and skipped (rerunning the command fills in what is missing). Planner options are
 passed through to `drive`.
 
+Ctrl-C / SIGTERM: the drive run in progress gets the signal, stops its nodes and closes its bag
+(the episodes up to the stop: a complete, readable bag, kept like any other; delete it to record
+that run again); `record_summary.json` marks it interrupted; one line, exit 130 / 143.
+
 Exploration: `--planner rule --explore P` makes the rule planner leave its lane on random straight
 lines (an excursion starts with probability P per plan and holds for 3-9 plans, see
 `RulePlanner`): the lane-keeping rules alone plan almost no lateral motion (median |dY| over the
@@ -20,10 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from i2d_common.graceful_stop import entry_point, run_child, stop_line
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -70,6 +75,7 @@ def drive_command(args: argparse.Namespace, scenario: str, seed: int, bag: Path,
     return cmd
 
 
+@entry_point('record_dataset')
 def main(argv=None) -> int:
     from i2d_common.dds import ros_environment
 
@@ -86,8 +92,18 @@ def main(argv=None) -> int:
                 print(f'record_dataset: {bag} exists, kept', flush=True)
                 continue
             t0 = time.monotonic()
-            proc = subprocess.run(drive_command(args, scenario, seed, bag, run_dir), env=ros_environment(),
-                                  capture_output=True, text=True)
+            try:
+                proc = run_child(drive_command(args, scenario, seed, bag, run_dir), env=ros_environment(),
+                                 capture_output=True, text=True)
+            except KeyboardInterrupt:   # drive got the signal too and has stopped
+                closed = (bag / 'metadata.yaml').is_file()
+                summary.append({'bag': name, 'seconds': round(time.monotonic() - t0, 1), 'summary': '',
+                                'interrupted': True, 'bag_closed': closed})
+                summary_path.write_text(json.dumps(summary, indent=1))
+                print(stop_line('record_dataset', f' while recording {name}: ' + (
+                    f'{bag} holds the episodes up to the stop (delete it to record the run again)' if closed
+                    else 'no bag written')), file=sys.stderr, flush=True)
+                return 130   # (the entry point makes it 143 after a SIGTERM)
             dt = time.monotonic() - t0
             if proc.returncode != 0:
                 failures += 1
