@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
+from i2d_common.graceful_stop import entry_point
 
 
 def bare_throughput(scenario: str, seconds: float, seed: int = 0, planner: str = 'rule') -> tuple[float, int]:
@@ -136,6 +137,7 @@ def ros_throughput(scenario: str, seconds: float, seed: int = 0, camera: bool = 
     return ticks / elapsed, ticks, timeouts
 
 
+@entry_point('bench_bridge')
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--scenario', default='day_straight')

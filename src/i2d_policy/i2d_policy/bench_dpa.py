@@ -14,6 +14,8 @@ from typing import Callable
 
 import torch
 
+from i2d_common.graceful_stop import entry_point
+
 from .ddim import DDIMSampler, DiffusionConfig, trace_eps_net
 from .state_encoder import FrameContext, StateEncoder, StateEncoderConfig
 from .unet1d import UNet1D, UNet1DConfig
@@ -31,6 +33,7 @@ def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     return statistics.median(times), min(times)
 
 
+@entry_point('bench_dpa')
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--threads', type=int, default=1, help='torch intra-op threads')
@@ -87,4 +90,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

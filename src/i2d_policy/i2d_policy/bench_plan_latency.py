@@ -38,6 +38,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from i2d_common.graceful_stop import entry_point
 from i2d_common.image import image_to_numpy, numpy_to_image
 from i2d_common.stamps import ns_to_stamp
 
@@ -320,6 +321,7 @@ def machine() -> list[str]:
             f'- torch {torch.__version__}, Python {platform.python_version()}']
 
 
+@entry_point('bench_plan_latency')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)

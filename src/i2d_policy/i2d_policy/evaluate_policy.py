@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from i2d_common.atomic import atomic_write
+from i2d_common.graceful_stop import entry_point
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 
 from .actions import DEFAULT_ACTION_SPACE, ActionSpace
@@ -164,6 +165,7 @@ def plot(result: dict, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+@entry_point('evaluate_policy')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--checkpoint', type=Path, default=None, help='a DPA checkpoint (omit: references only)')

@@ -19,6 +19,8 @@ import json
 import sys
 from pathlib import Path
 
+from i2d_common.graceful_stop import entry_point
+
 from .dpa import DiffusionPolicyActor
 
 PROVENANCE_KEYS = ('iteration', 'env_steps', 'train_config', 'eval_ref', 'world_size')
@@ -58,6 +60,7 @@ def export_actor(source: Path, dest: Path, note: str = '', eta: float | None = N
     return extra
 
 
+@entry_point('export_actor')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('source', type=Path, help="train_dpa's checkpoint.pt (or any DPA checkpoint)")

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from i2d_common.graceful_stop import entry_point
+
 from .dpa_policy_node import DPAPlanner, DPAPlannerConfig, plan_seed
 
 MODES = ('left', 'keep', 'right')
@@ -230,6 +232,7 @@ def draw(out: Path, env, scene: Scene, plans_map: np.ndarray, modes: ModeCount, 
 
 
 # ------------------------------------------------------------------------------ command
+@entry_point('multimodality')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -62,6 +62,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 import torch
 
+from i2d_common.graceful_stop import entry_point
 from i2d_control.path_tracking import PathFollower
 from i2d_sim_bridge.driving_env import DrivingEnv, TickStatus
 from i2d_sim_bridge.metrics import summarize
@@ -901,6 +902,7 @@ def evaluate(scenario: str, episodes: int, seed: int, cfg: OracleConfig, n_envs:
     return out
 
 
+@entry_point('oracle_planner')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description='Evaluate the privileged oracle planner per scenario on evaluation '
                                              'starts (SR / RC), or, with --analyse, which of those starts the '

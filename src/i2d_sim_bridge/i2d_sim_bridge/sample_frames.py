@@ -17,6 +17,8 @@ import time
 import cv2
 import numpy as np
 
+from i2d_common.graceful_stop import entry_point
+
 from .camera import CameraConfig
 from .driving_env import DrivingEnv, EnvConfig, TickStatus
 from .scenarios import KMH, Scenario, get_scenario, scenario_names
@@ -130,6 +132,7 @@ def scenario_table(names: list[str] | None = None) -> str:
     return '\n'.join(rows)
 
 
+@entry_point('sample_frames')
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--out', default='docs/img/scenarios', help='output folder')

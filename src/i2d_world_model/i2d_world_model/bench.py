@@ -18,6 +18,8 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from i2d_common.graceful_stop import entry_point
+
 from . import config as C
 from .autoregressive import AutoregressiveWorldModel
 from .config import EDMConfig, VideoUNetConfig
@@ -136,6 +138,7 @@ def plan_warp_cost(repeats: int = 20, batch: int = 1, bf16: bool = False) -> dic
     return out
 
 
+@entry_point('bench')
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--preset', default='default', choices=sorted(C.PRESETS))
@@ -167,4 +170,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == '__main__':
-    main()
+    raise SystemExit(main())

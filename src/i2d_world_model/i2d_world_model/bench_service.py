@@ -34,6 +34,8 @@ import tracemalloc
 import numpy as np
 import torch
 
+from i2d_common.graceful_stop import entry_point
+
 from . import config as C
 from .world_model import DiffDreamer
 
@@ -336,6 +338,7 @@ def report(res: dict, args, command: str) -> str:
     return '\n'.join(lines)
 
 
+@entry_point('bench_service')
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--preset', default='default', choices=sorted(C.PRESETS))

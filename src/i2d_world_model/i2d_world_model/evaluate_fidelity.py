@@ -65,6 +65,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from i2d_common.graceful_stop import entry_point
+
 PROBE_DY = 1.0 / 11.0   # centre of the Delta Y bin next to straight of the paper's 11 bins over (-0.5, 0.5) m
 """Delta Y per step of the controllability trajectories (metres, + = left)."""
 
@@ -418,6 +420,7 @@ def format_table(fid: list[dict], ctl: list[dict]) -> str:
     return '\n'.join(lines)
 
 
+@entry_point('evaluate_fidelity')
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--checkpoint', help='DiffDreamer checkpoint')

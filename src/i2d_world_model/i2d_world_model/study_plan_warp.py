@@ -23,6 +23,8 @@ import sys
 import numpy as np
 import torch
 
+from i2d_common.graceful_stop import entry_point
+
 from . import config as C
 from .dataset import BagClipDataset, driven_waypoints
 from .evaluate_fidelity import horizontal_shift, probe_shifts, psnr, side_trajectories
@@ -38,6 +40,7 @@ def _psnr_per_step(pred: np.ndarray, future: np.ndarray) -> list[float]:
     return [float(np.mean([psnr(pred[i, k], future[i, k]) for i in range(len(pred))])) for k in range(future.shape[1])]
 
 
+@entry_point('study_plan_warp')
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--bags', required=True, help='folder of recorded bags (with odom)')
