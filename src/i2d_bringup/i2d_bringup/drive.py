@@ -335,11 +335,16 @@ def main(argv=None) -> int:
 
     stack = Stack(stack_specs(args), ros_environment(domain), run_dir / 'logs')
     print(f'drive: ROS_DOMAIN_ID={domain}, logs in {run_dir / "logs"}', flush=True)
-    stack.start()
-    rclpy.init()
-    wmc = args.world_model_config
-    client = DriveClient(stack, keep_steps=0 if wmc is None else wmc.past_frames + 1 + wmc.horizon)
-    client.watch_stalls(args.stall_timeout, args.mode == 'lockstep')
+    try:
+        stack.start()
+        rclpy.init()
+        wmc = args.world_model_config
+        client = DriveClient(stack, keep_steps=0 if wmc is None else wmc.past_frames + 1 + wmc.horizon)
+        client.watch_stalls(args.stall_timeout, args.mode == 'lockstep')
+    except BaseException:   # a signal (or an error) while starting: no node is left behind
+        rclpy.try_shutdown()
+        stack.stop()
+        raise
     code = 0
     results = []
     partial = None   # the episode a stop or a stall cut short

@@ -83,6 +83,10 @@ def _raise_stop(signum, frame) -> None:  # noqa: ARG001
     raise StopSignal(signum)
 
 
+def _note_stop(signum, frame) -> None:  # noqa: ARG001
+    _record(signum)
+
+
 def _is_shutdown(exc: BaseException) -> bool:
     """rclpy's answer to its signal handler: ``ExternalShutdownException`` (rclpy imported lazily)."""
     executors = sys.modules.get('rclpy.executors')
@@ -106,6 +110,8 @@ def run_entry(prog: str, fn: Callable[[], object]) -> object:
         except SystemExit:
             raise
         except BaseException as exc:
+            for s in STOP_SIGNALS:  # main is over: a further signal must not cut the report short
+                signal.signal(s, _note_stop)
             stopped = isinstance(exc, KeyboardInterrupt) or _is_shutdown(exc)
             if not stopped and _State.signal is None:
                 raise  # a failure of its own: the traceback belongs to it
