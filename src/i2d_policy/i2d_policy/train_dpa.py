@@ -269,9 +269,11 @@ class TrainConfig:
         (conv_backbone.py) instead of the frozen pretrained EfficientNet, minibatches of whole env
         steps (the encoder runs once per env step), on the day_straight + test_traffic mix; the
         value loss's pull on the shared encoder cut to 0.005, the auxiliary driving-state loss on
-        s_t (weight 1) and PPO's clip at 0.2, the three changes that made it learn.
-        docs/dpa_training.md (sections 1-6): each change, measured at equal online steps. The runs
-        before 2026-12-17 14:40 used value_coef 0.5, aux_label_coef 0, clip_ratio 0.1."""
+        s_t (weight 1), PPO's clip at 0.2 and both learning rates annealed linearly to a tenth
+        over 50 k online steps, the four changes that made it learn.
+        docs/dpa_training.md (sections 1-7): each change, measured at equal online steps. The runs
+        before 2026-12-17 14:40 used value_coef 0.5, aux_label_coef 0, clip_ratio 0.1; before
+        2026-12-17 18:30 a constant learning rate (``--ppo.lr_schedule constant``)."""
         cfg = cls.demo()
         size = 64
         cfg.actor = dataclasses.replace(cfg.actor, encoder=StateEncoderConfig(
@@ -280,7 +282,8 @@ class TrainConfig:
             conv=ConvBackboneConfig(channels=(32, 64, 64), features=256)))
         cfg.env = SimEnvConfig.with_camera(size, size, scenarios=('day_straight', 'test_traffic'))
         cfg.ppo = dataclasses.replace(cfg.ppo, minibatch_by='env_step', minibatch_size=320, value_coef=0.005,
-                                      aux_label_coef=1.0, clip_ratio=0.2)
+                                      aux_label_coef=1.0, clip_ratio=0.2, lr_schedule='linear',
+                                      lr_anneal_env_steps=50_000, lr_final_frac=0.1)
         cfg.encoder = EncoderTrainingConfig(calibrate_bn=False, pretrain=False, freeze='none')
         cfg.run = dataclasses.replace(cfg.run, iterations=400, out_dir='runs/dpa/e2e', eval_episodes=0,
                                       actor_every_steps=10240)
