@@ -124,7 +124,7 @@ def test_topic_bag_info_on_a_recorded_drive(drive_bag, capsys):
     assert 'Storage id:        mcap' in out and 'Chunks:' in out and 'zstd' in out
     sec, nsec = divmod(summary.end_ns - summary.start_ns, 1_000_000_000)
     assert f'Duration:          {sec}.{nsec:09d}s' in out
-    assert 5.0 < summary.duration_ns * 1e-9 < 60.0  # ~200 ticks at a few ms to 0.1 s each
+    assert 0.0 < summary.duration_ns * 1e-9 < 120.0   # ~200 lockstep ticks: wall time, as fast as the machine runs them
     assert 'Bag size:' in out
 
 

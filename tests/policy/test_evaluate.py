@@ -193,22 +193,16 @@ def test_ctrl_c_stops_the_command_and_its_workers_with_one_line_and_130_keeping_
     import time
 
     out = tmp_path / 'eval'
-    proc = subprocess.Popen([sys.executable, '-m', 'i2d_policy.evaluate', '--planner', 'keep', '--scenarios',
-                             'test_straight', '--seeds', *map(str, range(1, 41)), '--episodes', '1', '--jobs', '2',
-                             '--out', str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS='1'))
-    lines, deadline = [], time.monotonic() + 240
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if line.startswith('[  1/40]') or not line:
-            break
+    from signal_helpers import start_until, stop_with
+    proc, lines = start_until([sys.executable, '-m', 'i2d_policy.evaluate', '--planner', 'keep', '--scenarios',
+                               'test_straight', '--seeds', *map(str, range(1, 41)), '--episodes', '1', '--jobs', '2',
+                               '--out', str(out)], lambda line: line.startswith('[  1/40]'), timeout=240,
+                              stderr=subprocess.PIPE)
     workers = _children(proc.pid)
     t0 = time.monotonic()
-    proc.send_signal(signal.SIGINT)
-    rest, err = proc.communicate(timeout=60)
+    text, err = stop_with(proc, lines, signal.SIGINT, timeout=60)
     stop_s = time.monotonic() - t0
-    assert proc.returncode == 130, ''.join(lines) + rest + err
+    assert proc.returncode == 130, text + err
     assert err.strip().splitlines() == ['evaluate: stopped on SIGINT'], err
     assert stop_s < 30, stop_s
     def alive(pids):
@@ -226,6 +220,6 @@ def test_ctrl_c_stops_the_command_and_its_workers_with_one_line_and_130_keeping_
         time.sleep(0.1)
     assert workers and not alive(workers), workers
     data = json.loads((out / 'episodes.json').read_text())
-    done = sum(ln.startswith('[') for ln in ''.join(lines + [rest]).splitlines())
+    done = sum(ln.startswith('[') for ln in text.splitlines())
     assert 1 <= len(data['episodes']) == done < 40
     print(f'evaluate --jobs 2: exit 130 {stop_s:.1f} s after SIGINT, {done} of 40 cells kept')

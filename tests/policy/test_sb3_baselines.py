@@ -257,18 +257,10 @@ def test_sigterm_stops_the_command_with_one_line_143_and_a_checkpoint_that_resum
             '--envs', '2', '--image-size', *map(str, SIZE), '--context-length', str(P), '--eval-every', '0',
             '--no-eval-at-start', '--log-every', '8', '--device', 'cpu', '--threads', '1',
             '--n-steps', '16', '--batch-size', '16', '--n-epochs', '1']
-    proc = subprocess.Popen([sys.executable, '-m', 'i2d_policy.sb3_baselines', *args, '--steps', '100000'],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS='1'))
-    lines, deadline = [], time.monotonic() + 180
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if '/100000 steps' in line or not line:
-            break
-    proc.send_signal(signal.SIGTERM)
-    rest, _ = proc.communicate(timeout=120)
-    text = ''.join(lines) + rest
+    from signal_helpers import start_until, stop_with
+    proc, lines = start_until([sys.executable, '-m', 'i2d_policy.sb3_baselines', *args, '--steps', '100000'],
+                              lambda line: '/100000 steps' in line)
+    text, _ = stop_with(proc, lines, signal.SIGTERM)
     assert proc.returncode == 143, text
     assert 'Traceback' not in text, text
     stops = [ln for ln in text.splitlines() if 'stopped on' in ln]

@@ -100,21 +100,13 @@ def test_ctrl_c_stops_the_process_after_its_iteration_with_one_line_130_and_a_ch
     import time
 
     out = tmp_path / 'sigint'
-    proc = subprocess.Popen([sys.executable, '-m', 'i2d_policy.train_dpa',
-                             *tiny_args(out, '--run.iterations', 1000, '--run.checkpoint_every', 0,
-                                        '--run.eval_episodes', 0, '--run.threads', 1)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS='1'))
-    lines, deadline = [], time.monotonic() + 180
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if line.startswith('it ') or not line:
-            break
+    from signal_helpers import start_until, stop_with
+    proc, lines = start_until([sys.executable, '-m', 'i2d_policy.train_dpa',
+                               *tiny_args(out, '--run.iterations', 1000, '--run.checkpoint_every', 0,
+                                          '--run.eval_episodes', 0, '--run.threads', 1)],
+                              lambda line: line.startswith('it '))
     t0 = time.monotonic()
-    proc.send_signal(signal.SIGINT)
-    rest, _ = proc.communicate(timeout=120)
-    text = ''.join(lines) + rest
+    text, _ = stop_with(proc, lines, signal.SIGINT)
     assert proc.returncode == 130, text
     assert 'Traceback' not in text, text
     stops = [ln for ln in text.splitlines() if 'stopped on' in ln]

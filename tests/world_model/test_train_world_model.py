@@ -140,17 +140,9 @@ def test_sigterm_stops_with_a_checkpoint_and_resume_continues(bags, tmp_path):
     out = tmp_path / 'sig'
     cmd = [sys.executable, '-m', 'i2d_world_model.train_world_model', *common(bags, out, 100000),
            '--eval-every', '100000', '--ckpt-every', '100000', '--threads', '1']
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS='1'))
-    lines, deadline = [], time.monotonic() + 120
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if line.startswith('train_world_model: step 2 '):
-            break
-    proc.send_signal(signal.SIGTERM)
-    rest, _ = proc.communicate(timeout=120)
-    text = ''.join(lines) + rest
+    from signal_helpers import start_until, stop_with
+    proc, lines = start_until(cmd, lambda line: line.startswith('train_world_model: step 2 '), timeout=120)
+    text, _ = stop_with(proc, lines, signal.SIGTERM)
     assert proc.returncode == 143, text
     assert 'Traceback' not in text, text
     assert [ln for ln in text.splitlines() if 'stopped on' in ln] == [

@@ -731,6 +731,8 @@ def evaluate(planners: list[Planner], scenarios: Sequence[str], seeds: Sequence[
         eta_max = elapsed / max(driven, 1e-9) * (total_w - done_w)       # every remaining episode completes
         s = summarize([e.result for e in eps])
         useful = sum(len(e.plans) for e in eps)
+        if out is not None:   # before the progress line: a stop right after it keeps this cell
+            write_episodes(out / 'episodes.json', [e for c2 in sorted(results) for e in results[c2]], meta)
         log(f'[{len(results):>3}/{len(cells)}] {planner.label:<24} {sc:<15} seed {seed:<3} {len(eps)} ep: '
             f'SR {s["success_rate"]:5.1f}% RC {s["route_completion"]:5.1f}% return {s["return_mean"]:7.1f} | '
             f'{dt:5.1f} s, {steps_run / max(dt, 1e-9):5.1f} policy steps/s ({100 * useful / max(steps_run, 1):.0f}% '
@@ -758,7 +760,6 @@ def evaluate(planners: list[Planner], scenarios: Sequence[str], seeds: Sequence[
             if video and not plan_video(frames, e.plans, folder / f'{stem}.gif', planner.image_size,
                                         planner.action_space):
                 videos_skipped = True
-        write_episodes(out / 'episodes.json', [e for c2 in sorted(results) for e in results[c2]], meta)
 
     if ros and (jobs > 1 or pictures or video):
         raise ValueError('--ros runs one cell at a time and records no plans: no --jobs, --pictures or --video')
