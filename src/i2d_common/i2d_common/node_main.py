@@ -37,7 +37,9 @@ def _spin(make_node, args, executor: str, num_threads: int, prog: str) -> int:
     node = None
     code = 0
     try:
-        node = make_node()
+        # The executor before the node: a node says 'ready' in its constructor, and a signal that
+        # came during the executor's __init__ left a half-built executor whose __del__ printed an
+        # AttributeError after the stop line.
         if executor == 'multi':
             ex = MultiThreadedExecutor(num_threads=num_threads)
         elif executor == 'single':
@@ -45,6 +47,7 @@ def _spin(make_node, args, executor: str, num_threads: int, prog: str) -> int:
             ex = SingleThreadedExecutor()
         else:
             raise ValueError(f"executor must be 'single' or 'multi', got {executor!r}")
+        node = make_node()
         # Python runs a signal handler only when the executor returns to Python: a node with no
         # traffic would see it late. A cheap periodic wake-up bounds the delay to 0.25 s.
         node.create_timer(SIGNAL_WAKEUP_PERIOD, lambda: None)
