@@ -44,3 +44,12 @@ def randomize():
 def batch_factory():
     """batch_factory(cfg, b=2, seed=0) -> training batch dict, see make_batch."""
     return make_batch
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread: these small networks run several times faster than on two busy cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -21,12 +21,7 @@ SIM_INFO_KEYS = {'final_obs', 'episode', 'ticks', 'route_completion', 'end_reaso
 """What SimPolicyEnv.step's info holds (its docstring; compared with a real one in the rollout test)."""
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures('one_thread')   # (conftest.py)
 
 
 @pytest.fixture(scope='module')

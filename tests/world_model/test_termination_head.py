@@ -22,13 +22,7 @@ EPISODES = [(200, 'collision'), (160, 'time_limit'), (125, 'collision')]
 12 full steps + a collision 5 ticks into the 13th (too short for a clip without a padded start)."""
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One thread: these small networks run several times faster than on two busy cores."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures('one_thread')   # (conftest.py)
 
 
 @pytest.fixture(scope='module')
