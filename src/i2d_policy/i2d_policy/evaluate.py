@@ -415,13 +415,12 @@ def same_result(a: EpisodeResult, b: EpisodeResult) -> bool:
 
 
 # ------------------------------------------------------------------------------------- video
-def plan_video(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], path: Path, image_size: tuple[int, int],
-               action_space: ActionSpace = DEFAULT_ACTION_SPACE, height: int = 256, fps: float = 4.0) -> bool:
-    """An animated GIF of the camera frames with each step's plan drawn on them (PIL); False if PIL is missing."""
-    try:
-        from PIL import Image, ImageDraw
-    except ImportError:
-        return False
+def plan_frames(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], image_size: tuple[int, int],
+                action_space: ActionSpace = DEFAULT_ACTION_SPACE, height: int = 256) -> list[Any]:
+    """The camera frames (h, w, 3) uint8, scaled to about ``height`` pixels, each with its step's
+    plan (ΔY bins) projected onto it through the pinhole camera -> RGB PIL images (PIL needed)."""
+    from PIL import Image, ImageDraw
+
     from i2d_sim_bridge.camera import CameraConfig, PinholeCamera
 
     h, w = image_size
@@ -443,6 +442,41 @@ def plan_video(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], pat
                 r = max(2, scale // 3)
                 draw.ellipse((x - r, y - r, x + r, y + r), outline=(255, 255, 0), width=1)
             draw.text((3, 2), f'step {k}', fill=(255, 255, 255))
+        images.append(img)
+    return images
+
+
+def plan_strip(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], image_size: tuple[int, int],
+               action_space: ActionSpace = DEFAULT_ACTION_SPACE, height: int = 128, gap: int = 2) -> np.ndarray:
+    """:func:`plan_frames` side by side, ``gap`` white columns apart -> one (H, W, 3) uint8 picture."""
+    tiles = [np.asarray(img.convert('RGB')) for img in plan_frames(frames, plans, image_size, action_space, height)]
+    if not tiles:
+        raise ValueError('plan_strip: no frames')
+    sep = np.full((tiles[0].shape[0], gap, 3), 255, np.uint8)
+    return np.concatenate([part for t in tiles for part in (t, sep)][:-1], axis=1)
+
+
+def plan_video(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], path: Path, image_size: tuple[int, int],
+               action_space: ActionSpace = DEFAULT_ACTION_SPACE, height: int = 256, fps: float = 4.0) -> bool:
+    """An animated GIF of the camera frames with each step's plan drawn on them (PIL; the drawing is
+    :func:`i2d_sim_bridge.plan_overlay.draw_plan`, shared with ``drive --video`` and the live view);
+    False if PIL is missing."""
+    try:
+        from PIL import Image
+    except ImportError:
+        return False
+    from i2d_sim_bridge.plan_overlay import camera_for, draw_plan, overlay_scale
+
+    h, w = image_size
+    cam = camera_for(h, w)
+    scale = overlay_scale(h, height)
+    images = []
+    for k, frame in enumerate(frames):
+        if k < len(plans):
+            wp = action_space.bins_to_waypoints(np.asarray(plans[k], dtype=np.int64))
+            img = draw_plan(frame, wp, cam, scale, label=f'step {k}')
+        else:
+            img = draw_plan(frame, None, cam, scale)
         images.append(img.convert('P', palette=Image.ADAPTIVE))
     if not images:
         return False

@@ -1,0 +1,60 @@
+"""TensorBoard events for the trainers: one writer per run folder (``<run>/tb``), on by default.
+
+Every trainer (``train_dpa``, ``train_world_model``, ``train_sb3``, ``train_i2d``) opens its writer
+with :func:`open_writer` before its long work starts, so a missing ``tensorboard`` package is a
+clear error at once rather than a run without events; each has a flag to turn them off. Writing
+events draws no random numbers and changes nothing the training computes (a resumed run stays
+exact with or without them). ``tensorboard --logdir runs/`` shows every run below ``runs/``.
+
+``torch.utils.tensorboard`` is imported when a writer is opened, so ``i2d_common`` itself needs
+neither torch nor tensorboard.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+TB_DIR = 'tb'
+"""The events' folder inside a run folder."""
+
+
+def open_writer(run_dir: str | Path, enabled: bool = True, off_flag: str = '--no-tensorboard',
+                error: type[BaseException] = SystemExit, who: str = ''):
+    """A ``SummaryWriter`` on ``<run_dir>/tb``, or None when ``enabled`` is false.
+
+    TensorBoard asked for (the default) but not importable raises ``error`` (the caller's set-up
+    error class) naming the package and ``off_flag``, the caller's way to turn events off."""
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:
+        prefix = f'{who}: ' if who else ''
+        raise error(f'{prefix}TensorBoard events are written by default, but tensorboard does not import '
+                    f'({exc}): install it (requirements.txt pins it) or turn the events off with {off_flag}') from exc
+    return SummaryWriter(str(Path(run_dir) / TB_DIR))
+
+
+def add_scalars(writer, values: Mapping[str, Any], step: int, prefix: str = '', skip: Iterable[str] = ()) -> None:
+    """Every finite number of ``values`` as the scalar ``prefix + key`` at ``step`` (text, empty
+    cells, NaN and booleans are left out), then flush (a long run's events reach the disk as it goes)."""
+    if writer is None:
+        return
+    skip = set(skip)
+    for key, value in values.items():
+        if key in skip or isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            continue
+        if math.isfinite(float(value)):
+            writer.add_scalar(prefix + key, float(value), int(step))
+    writer.flush()
+
+
+def add_image(writer, tag: str, image: np.ndarray, step: int) -> None:
+    """An (h, w, 3) uint8 picture as the image ``tag`` at ``step``, then flush."""
+    if writer is None:
+        return
+    writer.add_image(tag, np.ascontiguousarray(image, dtype=np.uint8), int(step), dataformats='HWC')
+    writer.flush()
