@@ -262,3 +262,19 @@ def test_linear_learning_rate_schedule_is_logged_and_resumes_exactly(tmp_path):
         assert float(r['lr_policy']) == pytest.approx(want, rel=1e-9)
     assert float(log[-1]['lr_policy']) < float(log[0]['lr_policy'])
     assert rows(split) == log and digest(split) == digest(straight)
+
+
+def test_init_actor_starts_a_fresh_run_from_trained_weights_and_refuses_a_misfit(tmp_path):
+    trained = tmp_path / 'trained'
+    main(tiny_args(trained, '--run.iterations', 2))
+    fresh = tmp_path / 'fresh'
+    main(tiny_args(fresh, '--run.iterations', 1, '--ppo.lr_policy', 0, '--ppo.lr_value', 0))
+    tuned = tmp_path / 'tuned'   # zero learning rates: the run's weights stay those it started from
+    main(tiny_args(tuned, '--run.iterations', 1, '--ppo.lr_policy', 0, '--ppo.lr_value', 0,
+                   '--run.init_actor', trained / CKPT_NAME))
+    assert digest(tuned) == digest(trained) != digest(fresh)
+    assert json.loads((tuned / 'config.json').read_text())['run']['init_actor'] == str(trained / CKPT_NAME)
+    with pytest.raises(SystemExit, match='cannot start from run.init_actor: .*does not match'):
+        main(tiny_args(tmp_path / 'misfit', '--run.init_actor', trained / CKPT_NAME, '--actor.unet.dim', 16))
+    with pytest.raises(SystemExit, match='cannot start from run.init_actor'):
+        main(tiny_args(tmp_path / 'missing', '--run.init_actor', tmp_path / 'nothing.pt'))

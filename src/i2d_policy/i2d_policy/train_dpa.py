@@ -162,6 +162,11 @@ class RunConfig:
     """Parallel sub-envs of the evaluation."""
     resume: str = ''
     """Checkpoint to continue from: a path, 'auto' (checkpoint.pt in out_dir, if any), '' = start fresh."""
+    init_actor: str = ''
+    """A fresh run starts from this DPA checkpoint's weights (an ``actors/actor_*.pt``, a run's
+    ``checkpoint.pt`` or a shipped model; its config must match ``actor``) instead of a random
+    initialisation, with fresh optimizers and no encoder warm-up: fine-tuning a trained actor on other
+    scenarios. Ignored when the run resumes (the checkpoint holds the weights)."""
     quiet: bool = False
     """No progress lines."""
     actor_every_steps: int = 0
@@ -853,8 +858,15 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
     eval_ref: dict[str, float] = {}
     pretrain_logs: dict[str, float] = {}
+    if payload is None and run.init_actor:
+        try:
+            actor.load(run.init_actor)
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f'cannot start from run.init_actor: {exc}') from exc
+        actor.eval()
+        log(f'[init] actor weights from {run.init_actor}')
     if payload is None:
-        if ddp.main:
+        if ddp.main and not run.init_actor:
             pretrain_logs = prepare_encoder(actor, cfg, device, log)
             if pretrain_logs:
                 log(f'[encoder] {int(pretrain_logs["clips"])} warm-up clips, '
