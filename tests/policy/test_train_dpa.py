@@ -11,8 +11,9 @@ import torch
 
 from i2d_policy.dpa import DiffusionPolicyActor
 from i2d_policy.ppo import PPOConfig, RolloutBatch, make_optimizers, ppo_update
-from i2d_policy.train_dpa import (CKPT_NAME, CSV_NAME, PNG_NAME, TIMING_FIELDS, TrainConfig, evaluate, main,
-                                  parameter_digest, resolve_config, train)
+from i2d_policy.train_dpa import (CKPT_NAME, CSV_FIELDS, CSV_NAME, PNG_NAME, TIMING_FIELDS, TrainConfig, evaluate,
+                                  main, parameter_digest, resolve_config, train)
+from tb_check import read_tb
 
 from .conftest import tiny_dpa_config
 
@@ -66,14 +67,26 @@ def test_two_iterations_write_csv_png_and_a_loadable_checkpoint(tmp_path):
 
 
 def test_resume_continues_exactly(tmp_path):
+    """... and TensorBoard (on by default) changes nothing: the split run writes no events."""
     straight, split = tmp_path / 'straight', tmp_path / 'split'
-    main(tiny_args(straight, '--run.iterations', 4))
-    main(tiny_args(split, '--run.iterations', 2))
+    main(tiny_args(straight, '--run.iterations', 4, '--run.tensorboard_images_every', 3))
+    main(tiny_args(split, '--run.iterations', 2, '--run.tensorboard', 'false'))
     main(['--run.out_dir', str(split), '--run.resume', 'auto', '--run.iterations', '4'])
     assert rows(split) == rows(straight)
     assert digest(split) == digest(straight)
     payload = torch.load(split / CKPT_NAME, weights_only=True)
     assert payload['extra']['iteration'] == 4
+    assert not (split / 'tb').exists()
+    tb = read_tb(straight / 'tb')
+    numeric = [k for k in CSV_FIELDS if k != 'iteration' and k != 'aux_label_mse']   # (NaN without the aux loss)
+    assert set(numeric) <= set(tb.scalars)
+    log = rows(straight)
+    assert [s for s, _ in tb.scalars['env_steps']] == [int(r['env_steps']) for r in log]
+    assert [v for _, v in tb.scalars['value_loss']] == pytest.approx([float(r['value_loss']) for r in log])
+    # the rollout's frames with their plans: the first iteration, every 3rd and the last
+    assert [s for s, _, _ in tb.images['rollout/frames_and_plans']] == [8, 24, 32]
+    _, width, height = tb.images['rollout/frames_and_plans'][0]
+    assert width > 4 * height > 0   # TB_FRAMES frames side by side
 
 
 def test_a_stop_request_ends_after_the_iteration_with_a_checkpoint_and_resume_is_exact(tmp_path):

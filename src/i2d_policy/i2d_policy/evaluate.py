@@ -418,32 +418,15 @@ def same_result(a: EpisodeResult, b: EpisodeResult) -> bool:
 def plan_frames(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], image_size: tuple[int, int],
                 action_space: ActionSpace = DEFAULT_ACTION_SPACE, height: int = 256) -> list[Any]:
     """The camera frames (h, w, 3) uint8, scaled to about ``height`` pixels, each with its step's
-    plan (ΔY bins) projected onto it through the pinhole camera -> RGB PIL images (PIL needed)."""
-    from PIL import Image, ImageDraw
-
-    from i2d_sim_bridge.camera import CameraConfig, PinholeCamera
+    plan (ΔY bins) drawn on it (:func:`i2d_sim_bridge.plan_overlay.draw_plan`) -> RGB PIL images (PIL needed)."""
+    from i2d_sim_bridge.plan_overlay import camera_for, draw_plan, overlay_scale
 
     h, w = image_size
-    cam = PinholeCamera(CameraConfig(width=int(w), height=int(h)))
-    scale = max(1, int(round(height / h)))
-    images = []
-    for k, frame in enumerate(frames):
-        img = Image.fromarray(np.asarray(frame, dtype=np.uint8)).resize((w * scale, h * scale), Image.NEAREST)
-        if k < len(plans):
-            wp = action_space.bins_to_waypoints(np.asarray(plans[k], dtype=np.int64))
-            pts = np.concatenate([np.zeros((1, 3)), np.c_[wp, np.zeros(len(wp))]])
-            uv, depth = cam.project(pts)
-            ok = (depth > 0.05) & np.all(np.isfinite(uv), axis=1)
-            xy = [((u + 0.5) * scale, (v + 0.5) * scale) for (u, v), good in zip(uv, ok) if good]
-            draw = ImageDraw.Draw(img)
-            if len(xy) > 1:
-                draw.line(xy, fill=(255, 40, 200), width=max(2, scale // 3))
-            for x, y in xy[1:]:
-                r = max(2, scale // 3)
-                draw.ellipse((x - r, y - r, x + r, y + r), outline=(255, 255, 0), width=1)
-            draw.text((3, 2), f'step {k}', fill=(255, 255, 255))
-        images.append(img)
-    return images
+    cam = camera_for(h, w)
+    scale = overlay_scale(h, height)
+    return [draw_plan(frame, action_space.bins_to_waypoints(np.asarray(plans[k], dtype=np.int64)), cam, scale,
+                      label=f'step {k}') if k < len(plans) else draw_plan(frame, None, cam, scale)
+            for k, frame in enumerate(frames)]
 
 
 def plan_strip(frames: Sequence[np.ndarray], plans: Sequence[Sequence[int]], image_size: tuple[int, int],

@@ -20,8 +20,10 @@ One iteration (straight-line code in :func:`train`):
    (N, P+1) frame windows, samples a plan with the fine-tuning eta and keeps the denoising chain;
 2. PPO update over (env step, denoising step) pairs of the last ``ppo.ft_steps`` denoising steps
    (0 = all K, as the paper; DPPO validated fine-tuning the last 5-10);
-3. logs (CSV per iteration, TensorBoard when it imports, a learning-curve PNG), progress line with
-   rates and ETA, checkpoint every ``run.checkpoint_every`` iterations.
+3. logs (CSV per iteration; TensorBoard events in ``tb/``: the CSV's columns and, every
+   ``run.tensorboard_images_every`` iterations, a strip of sub-env 0's camera frames with the plans
+   sampled on them; a learning-curve PNG redrawn from the whole CSV), progress line with rates and
+   ETA, checkpoint every ``run.checkpoint_every`` iterations.
 
 Checkpoints (``checkpoint.pt`` in the run folder, written atomically by
 :meth:`~i2d_policy.dpa.DiffusionPolicyActor.save`): actor weights and config, optimizer states,
@@ -69,6 +71,7 @@ from torch import nn
 
 from i2d_common.atomic import atomic_write
 from i2d_common.graceful_stop import GracefulStop, entry_point
+from i2d_common.tensorboard_events import add_image, add_scalars, open_writer
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 
 from .ddim import DiffusionConfig
@@ -87,7 +90,7 @@ ENCODER_FREEZE = ('none', 'backbone', 'backbone+transformer', 'all')
 CSV_NAME, PNG_NAME, CKPT_NAME, CONFIG_NAME = 'train_log.csv', 'learning_curve.png', 'checkpoint.pt', 'config.json'
 RESUME_MAY_CHANGE = ('run.iterations', 'run.resume', 'run.device', 'run.checkpoint_every',
                      'run.plot_every', 'run.eval_episodes', 'run.eval_seed', 'run.eval_envs',
-                     'run.out_dir', 'run.threads', 'run.quiet', 'run.actor_every_steps')
+                     'run.out_dir', 'run.threads', 'run.quiet', 'run.actor_every_steps', 'run.tensorboard')
 """Settings a resumed run may change; any other difference from the checkpoint's config is an error."""
 
 
@@ -169,6 +172,12 @@ class RunConfig:
     scenarios. Ignored when the run resumes (the checkpoint holds the weights)."""
     quiet: bool = False
     """No progress lines."""
+    tensorboard: bool = True
+    """Write TensorBoard events to <out_dir>/tb (every train_log.csv column against env steps, the
+    evaluations, the rollout images); false = none (``tensorboard --logdir runs/`` shows them)."""
+    tensorboard_images_every: int = 10
+    """TensorBoard image of the rollout (sub-env 0's first camera frames, each with the plan sampled
+    there) at the first iteration of a session, then every this many iterations and at the last; <= 0 = none."""
     actor_every_steps: int = 0
     """Also keep the actor alone every this many env steps as actors/actor_<env steps>.pt (for
     evaluation at online-step budgets: ``evaluate --planner dpa:PATH``); 0 = never."""
@@ -709,12 +718,16 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, title: str = '',
     plt.close(fig)
 
 
-def _tensorboard(out_dir: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:   # tensorboard is not installed here: CSV and PNG only
-        return None
-    return SummaryWriter(str(out_dir / 'tb'))
+TB_FRAMES = 6
+"""Camera frames (policy steps) in the rollout's TensorBoard image."""
+
+
+def rollout_image(shots: list[tuple[np.ndarray, np.ndarray]], image_size: tuple[int, int], action_space) -> np.ndarray:
+    """(frame (h, w, 3) uint8, plan (H,) bins) of consecutive policy steps -> one picture: the
+    frames side by side, each with its plan projected onto it (evaluate.plan_strip)."""
+    from .evaluate import plan_strip
+
+    return plan_strip([f for f, _ in shots], [b for _, b in shots], tuple(image_size), action_space)
 
 
 def _fmt_time(seconds: float) -> str:
@@ -748,14 +761,16 @@ class _PPOView(nn.Module):
 
 def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tensor, steps: int,
                     n_ft: int, eta: float, generator: torch.Generator,
-                    keep: str = 'none', labels: bool = False
+                    keep: str = 'none', labels: bool = False,
+                    watch: Callable[[torch.Tensor, torch.Tensor], None] | None = None
                     ) -> tuple[RolloutBatch, torch.Tensor, list[EpisodeResult], int]:
     """``steps`` policy steps of every sub-env -> (batch, last obs, episodes that ended, ticks run).
 
     ``keep``: what the batch carries for an encoder update: 'frames' (the observations), 'tokens'
     (their backbone tokens, for a frozen backbone) or 'none'. ``labels``: the batch also carries
     the simulator's driving-state labels of every observation (``env.driving_state()``, for
-    ``ppo.aux_label_coef``).
+    ``ppo.aux_label_coef``). ``watch(obs, bins)``: called at every step with the observation and the
+    sampled plans (E, H) (it only reads them: the rollout is the same with or without it).
     """
     device = actor.device
     enc = actor.encoder
@@ -769,6 +784,8 @@ def collect_rollout(actor: DiffusionPolicyActor, env: PolicyEnv, obs: torch.Tens
             tokens = enc.encode_frames(obs.to(device))     # (E, P+1, d_model)
             state = enc.forward_tokens(tokens)             # (E, state_dim)
         pred = actor.predict_action(state=state, generator=generator, eta=eta, return_chain=True)
+        if watch is not None:
+            watch(obs, pred['bins'])
         next_obs, reward, term, trunc, info = env.step(pred['bins'].cpu())
         preds.append({k: pred[k] for k in ('state', 'chain', 'log_probs', 'value')})
         rewards.append(reward)
@@ -854,6 +871,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             raise ValueError(f'the training env gives observations {tuple(env.obs_shape)}, the actor takes {want}')
         if cfg.ppo.aux_label_coef > 0 and not hasattr(env, 'driving_state'):
             raise ValueError('ppo.aux_label_coef > 0 needs an env with driving_state() (the simulator\'s labels)')
+    writer = open_writer(out_dir, run.tensorboard, '--run.tensorboard false', who='train_dpa') if ddp.main else None
     generators = {'rollout': torch.Generator(device=device).manual_seed(run.seed * 7919 + ddp.rank),
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
     eval_ref: dict[str, float] = {}
@@ -882,6 +900,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             eval_ref.update({f'before_{k}': v for k, v in before.items()})
             log(f'[eval] before training: return {before["return_mean"]:.1f} RC {before["route_completion"]:.1f}% '
                 f'SR {before["success_rate"]:.1f}%')
+            add_scalars(writer, before, 0, prefix='eval/')
     label_head = None
     if cfg.ppo.aux_label_coef > 0:   # the auxiliary driving-state head (trainer state, not part of the actor)
         label_head = StateLabelHead(cfg.actor.encoder.state_dim, len(DRIVING_STATE_LABELS)).to(device)
@@ -914,7 +933,6 @@ def train(cfg: TrainConfig, stop_request: Any = None,
         log(f'resumed {resume_path} at iteration {start} ({env_steps} env steps)')
     if ddp.main:
         (out_dir / CONFIG_NAME).write_text(json.dumps(cfg.to_dict(), indent=2) + '\n')
-    writer = _tensorboard(out_dir) if ddp.main else None
 
     k_total, n_ft = cfg.actor.diffusion.n_steps, cfg.n_ft_steps
     keep = 'none' if not cfg.ppo.train_encoder else ('tokens' if cfg.encoder.token_inputs else 'frames')
@@ -945,9 +963,19 @@ def train(cfg: TrainConfig, stop_request: Any = None,
         # ---- 1. rollout in the policy environment
         t0 = time.perf_counter()
         actor.eval()
+        every_image = run.tensorboard_images_every
+        shots: list[tuple[np.ndarray, np.ndarray]] = []   # sub-env 0's first frames and plans, for TensorBoard
+
+        def watch(o: torch.Tensor, bins: torch.Tensor) -> None:
+            if len(shots) < TB_FRAMES:
+                shots.append((o[0, -1].permute(1, 2, 0).cpu().numpy().copy(), bins[0].cpu().numpy().copy()))
+
+        image_due = writer is not None and every_image > 0 and (
+            iteration == start + 1 or iteration % every_image == 0 or iteration == run.iterations)
         batch, obs, episodes, ticks = collect_rollout(actor, env, obs, run.rollout_steps, n_ft, eta,
                                                       generators['rollout'], keep,
-                                                      labels=label_head is not None)
+                                                      labels=label_head is not None,
+                                                      watch=watch if image_due else None)
         t_rollout = time.perf_counter() - t0
         step_reward_sum = float(batch.rewards.sum())
         batch.rewards = batch.rewards * run.reward_scale
@@ -987,10 +1015,10 @@ def train(cfg: TrainConfig, stop_request: Any = None,
         if ddp.main:
             rows.append(row)
             write_log(out_dir / CSV_NAME, rows)
-            if writer is not None:
-                for key, value in row.items():
-                    if isinstance(value, (int, float)) and key != 'iteration':
-                        writer.add_scalar(key, value, env_steps)
+            add_scalars(writer, row, env_steps, skip=('iteration',))
+            if shots:
+                add_image(writer, 'rollout/frames_and_plans',
+                          rollout_image(shots, cfg.actor.encoder.image_size, actor.action_space), env_steps)
             if iteration % max(1, run.plot_every) == 0 or iteration == run.iterations:
                 plot_learning_curve(rows, out_dir / PNG_NAME, title=f'{out_dir.name}: {", ".join(cfg.env.scenarios)}',
                                     reference=eval_ref)
@@ -1028,6 +1056,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
         log(f'[eval] after training: return {after["return_mean"]:.1f} RC {after["route_completion"]:.1f}% '
             f'SR {after["success_rate"]:.1f}%')
         (out_dir / 'eval.json').write_text(json.dumps(eval_ref, indent=2) + '\n')
+        add_scalars(writer, after, env_steps, prefix='eval/')
         if rows:
             plot_learning_curve(rows, out_dir / PNG_NAME, title=f'{out_dir.name}: {", ".join(cfg.env.scenarios)}',
                                 reference=eval_ref)
