@@ -20,6 +20,8 @@ setup(
         'console_scripts': [
             'drive = i2d_bringup.drive:main',
             'topic = i2d_bringup.topic_tool:main',
+            # the live view in the Foxglove app (drive --view)
+            'foxglove_view = i2d_bringup.foxglove_view_node:main',
             # the yardstick and the trainers, on PATH with drive (scripts/env.sh)
             'evaluate = i2d_policy.evaluate:main',
             'train_dpa = i2d_policy.train_dpa:main',
