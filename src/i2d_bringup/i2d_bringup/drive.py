@@ -29,6 +29,10 @@ frames and plans, and after the last episode asks ``world_model/imagine`` for fo
 point H policy steps before that episode's end: constant left, straight, constant right and the
 plan the planner chose there. ``<run-dir>/imagined.png`` shows them under the frames that were
 recorded, ``imagined.json`` their plans, predicted rewards and pixel errors (``imagined.py``).
+
+``--view`` also starts ``foxglove_view``: the graph live in the Foxglove app on
+``ws://127.0.0.1:<--view-port>`` (layout: ``docs/foxglove/i2d_layout.json``; with ``--imagine``
+it also shows the world model's futures of the current plan).
 """
 from __future__ import annotations
 
@@ -128,6 +132,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--world-model', type=Path, default=None, metavar='PATH',
                    help='--imagine: the DiffDreamer checkpoint (DiffDreamer.save); default: the shipped one, '
                         'share/i2d_world_model/models/diffdreamer_default.pt')
+    p.add_argument('--view', action='store_true',
+                   help='also start foxglove_view: the graph live in the Foxglove app on ws://127.0.0.1:PORT '
+                        '(layout docs/foxglove/i2d_layout.json)')
+    p.add_argument('--view-port', type=int, default=8765, metavar='PORT', help='--view: the WebSocket port')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
@@ -180,6 +188,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.world_model_config = None
     if args.world_model is not None and not args.imagine:
         p.error('--world-model applies to --imagine only')
+    if not 0 <= args.view_port <= 65535:
+        p.error(f'--view-port must be in [0, 65535], got {args.view_port}')
     if args.imagine:
         try:
             args.world_model_config = world_model_config(args.world_model)
@@ -243,11 +253,26 @@ def stack_specs(args) -> list[NodeSpec]:
         if args.world_model is not None:   # else the node serves the shipped world model
             wm['checkpoint'] = str(Path(args.world_model).resolve())
         specs.append(NodeSpec('i2d_world_model', 'diffdreamer', parameters=wm))
+    if getattr(args, 'view', False):
+        specs.append(view_spec(args))
     if args.record is not None:
         specs.append(NodeSpec('i2d_sim_bridge', 'bag_recorder', parameters={
             'output': str(args.record), 'storage': args.storage,
             'topics': list(args.record_topics)}))
     return specs
+
+
+def view_spec(args) -> NodeSpec:
+    """The live view of ``--view``; with ``--imagine`` it asks the world model about the current plan
+    with that model's context length and frame size."""
+    params: dict[str, object] = {'port': int(args.view_port)}
+    wmc = getattr(args, 'world_model_config', None)
+    if wmc is not None:
+        params.update(imagine_context_frames=int(wmc.context_frames), imagine_width=int(wmc.image_width),
+                      imagine_height=int(wmc.image_height), imagine_seed=int(args.seed))
+    else:
+        params['imagine_period'] = 0.0
+    return NodeSpec('i2d_bringup', 'foxglove_view', parameters=params)
 
 
 def expected_subscriptions(args) -> list[tuple[str, str]]:
@@ -335,6 +360,9 @@ def main(argv=None) -> int:
 
     stack = Stack(stack_specs(args), ros_environment(domain), run_dir / 'logs')
     print(f'drive: ROS_DOMAIN_ID={domain}, logs in {run_dir / "logs"}', flush=True)
+    if args.view:
+        print(f'drive: live view on ws://127.0.0.1:{args.view_port} (Foxglove app: Open connection, '
+              'then import docs/foxglove/i2d_layout.json)', flush=True)
     try:
         stack.start()
         rclpy.init()
