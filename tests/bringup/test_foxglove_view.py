@@ -230,3 +230,17 @@ def test_heavy_topics_are_read_only_while_watched(view):
     while view._lazy_subs and time.monotonic() < deadline:
         time.sleep(0.05)
     assert view._lazy_subs == {}
+
+
+def test_the_shipped_layout_is_generated_and_names_served_channels():
+    import re
+    from pathlib import Path
+
+    from i2d_bringup import foxglove_view as fv
+    from i2d_bringup.foxglove_layout import LAYOUT_FILE, layout_json
+
+    repo = Path(__file__).resolve().parents[2]
+    text = (repo / LAYOUT_FILE).read_text()
+    assert text == layout_json(), 'regenerate: python -m i2d_bringup.foxglove_layout --write docs/foxglove/i2d_layout.json'
+    named = set(re.findall(r'"(/[a-z_/]+)', text))
+    assert named and named <= set(fv.TOPICS), named - set(fv.TOPICS)
