@@ -411,8 +411,9 @@ def main(argv=None) -> int:
         partial = client.partial_result('stalled')
         print(f'drive: {exc}', file=sys.stderr, flush=True)
         code = 1
-    except NodeDied as exc:
-        print(f'drive: {exc}', file=sys.stderr)
+    except NodeDied as exc:   # the episode it cut short is kept, as after a stop or a stall
+        partial = client.partial_result('node_died')
+        print(f'drive: {exc}', file=sys.stderr, flush=True)
         code = 1
     except (GraphTimeout, TimeoutError, RuntimeError) as exc:
         print(f'drive: {exc}', file=sys.stderr)
