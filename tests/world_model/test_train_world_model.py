@@ -15,6 +15,8 @@ from i2d_world_model import train_world_model as T
 from i2d_world_model.autoregressive import AutoregressiveWorldModel
 from i2d_world_model.world_model import DiffDreamer
 
+from tb_check import read_tb
+
 from .test_dataset import record_bag
 
 
@@ -61,16 +63,27 @@ def test_three_steps_write_csv_sample_checkpoint_and_resume(bags, tmp_path, caps
 
 def test_resume_is_exact(bags, tmp_path):
     """2 + 3 resumed steps (the cut falls mid-epoch: 3 batches per epoch) end with the same parameters
-    as 5 steps in one go: data order, noise and optimizer state are all restored."""
+    as 5 steps in one go: data order, noise and optimizer state are all restored. TensorBoard (on
+    by default; off in the resumed run) changes nothing."""
     one, two = tmp_path / 'one', tmp_path / 'two'
-    assert T.main(common(bags, one, 5) + ['--eval-every', '100']) == 0
-    assert T.main(common(bags, two, 2) + ['--eval-every', '100']) == 0
-    assert T.main(common(bags, two, 5) + ['--eval-every', '100', '--resume']) == 0
+    assert T.main(common(bags, one, 5) + ['--eval-every', '4']) == 0
+    assert T.main(common(bags, two, 2) + ['--eval-every', '4', '--no-tensorboard']) == 0
+    assert T.main(common(bags, two, 5) + ['--eval-every', '4', '--resume', '--no-tensorboard']) == 0
     a = torch.load(one / 'train_state.pt', weights_only=True)['model']
     b = torch.load(two / 'train_state.pt', weights_only=True)['model']
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
+    assert not (two / 'tb').exists()
+    tb = read_tb(one / 'tb')
+    for tag in ('loss', 'diffusion', 'dynamics', 'structure', 'reward', 'termination', 'lr', 'clips_per_s',
+                'grad_norm', 'val_loss', 'val_diffusion', 'fidelity/psnr_db', 'fidelity/ssim'):
+        assert tag in tb.scalars, tag
+    assert [s for s, _ in tb.scalars['loss']] == [1, 2, 3, 4, 5]
+    assert [float(r['loss']) for r in rows(one / 'log.csv')] == pytest.approx([v for _, v in tb.scalars['loss']])
+    assert [s for s, _ in tb.scalars['fidelity/psnr_db']] == [4, 5]   # each --eval-every and the end
+    assert [s for s, _, _ in tb.images['samples/context_truth_imagined']] == [4, 5]
+    assert (one / 'loss_curves.png').stat().st_size > 0
 
 
 def test_autoregressive_baseline_trains_with_the_same_command(bags, tmp_path, capsys):

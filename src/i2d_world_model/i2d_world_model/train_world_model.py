@@ -13,11 +13,14 @@ with an episode's last step (`--episode-ends`) and those that start at an episod
 
 Writes into --out (rank 0 only):
     log.csv             one row per --log-every steps: step, epoch, time, lr, clips/s and every loss term
-    tb/                 TensorBoard events, only when torch.utils.tensorboard imports
+    tb/                 TensorBoard events (unless --no-tensorboard): every log.csv column, the sample
+                        clips' fidelity (fidelity/psnr_db, fidelity/ssim) and the sample picture
+                        (samples/context_truth_imagined) at each --eval-every
     samples/step_XXXXXX.png  context | ground truth | imagined, one held-out clip per row
     train_state.pt      resume state: model, optimizer, step, epoch, RNG states, args (atomic write)
     model.pt            DiffDreamer.save checkpoint for the node / evaluation (atomic write)
-    loss_curves.png     every loss term over the steps (train_world_model.plot_log), at the end
+    loss_curves.png     every loss term over the steps (train_world_model.plot_log), redrawn from the
+                        whole log.csv at each --eval-every and at the end
     ranks.json          sha1 of the final parameters on every rank (equal under DDP)
     args.json, data.json
 
@@ -55,6 +58,7 @@ MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel
 
 from i2d_common.atomic import atomic_torch_save, atomic_write
 from i2d_common.graceful_stop import GracefulStop, entry_point
+from i2d_common.tensorboard_events import add_image, add_scalars, open_writer
 
 
 @dataclass
@@ -144,6 +148,9 @@ class Args:
     heads_only: bool = False
     """Train only the reward and termination heads (and the fallback state encoder they share) on the
     recorded frames; the denoiser is neither called nor changed."""
+    tensorboard: bool = True
+    """Write TensorBoard events to <out>/tb: the log.csv columns, the sample clips' PSNR / SSIM and the
+    sample picture (--no-tensorboard: none; ``tensorboard --logdir runs/`` shows them)."""
 
 
 def parse_args(argv=None) -> Args:
@@ -321,9 +328,14 @@ def terminal_steps(ds: BagClipDataset) -> int:
     return int(sum(ds.steps[b].terminated[t + 1:t + ds.horizon + 1].sum() for b, t in ds.index))
 
 
-def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Path, seed: int = 0) -> None:
-    """PNG: per held-out clip one row: the P+1 context frames | H ground-truth frames | H imagined."""
+def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Path,
+                   seed: int = 0) -> tuple[np.ndarray, dict[str, float]]:
+    """PNG: per held-out clip one row: the P+1 context frames | H ground-truth frames | H imagined
+    -> (the picture (H, W, 3) uint8, the imagined frames' fidelity to the recorded ones: mean
+    ``psnr_db`` and ``ssim`` over the clips and steps, evaluate_fidelity's measures)."""
     from PIL import Image
+
+    from .evaluate_fidelity import _per_step as per_step_fidelity
 
     cfg = model.config
     idx = np.linspace(0, len(val) - 1, num=min(n, len(val))).round().astype(int)
@@ -353,6 +365,12 @@ def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Pat
     tmp = path.with_suffix('.tmp.png')
     Image.fromarray(img).save(tmp)
     os.replace(tmp, path)
+    pred = imag.permute(0, 1, 3, 4, 2).numpy()                              # (n, H, h, w, 3)
+    real = frames[:, cfg.context_frames:].permute(0, 1, 3, 4, 2).numpy()
+    per_step = per_step_fidelity(pred, real)                                # (n, H) each
+    fidelity = {'psnr_db': float(np.mean(np.minimum(per_step['psnr'], 100.0))),   # (identical frames: inf)
+                'ssim': float(np.mean(per_step['ssim']))}
+    return img, fidelity
 
 
 @torch.no_grad()
@@ -375,6 +393,13 @@ def validate(model: WorldModelBase, loader: DataLoader, batches: int, seed: int,
             n += 1
     model.train(was)
     return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def _plot_log_or_say(csv_path: Path, png_path: Path, say) -> None:
+    try:
+        plot_log(csv_path, png_path)
+    except Exception as exc:  # matplotlib missing or an empty log: the CSV is the record
+        say(f'no loss_curves.png ({type(exc).__name__}: {exc})')
 
 
 def _override(cfg, flag: str, section: str, **values):
@@ -414,6 +439,7 @@ def _train(args: Args, stop_request) -> int:
     out = Path(args.out)
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
+    tb = open_writer(out, args.tensorboard, '--no-tensorboard', who='train_world_model') if is_main else None
 
     def say(msg: str) -> None:
         if is_main:
@@ -529,13 +555,6 @@ def _train(args: Args, stop_request) -> int:
         + (f' ({sum(p.numel() for p in trainable) / 1e6:.3f} M trained: --heads-only)' if args.heads_only else '')
         + f', device {device}, world size {world}, batch {args.batch_size} x {world}')
 
-    tb = None
-    if is_main:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-            tb = SummaryWriter(str(out / 'tb'))
-        except Exception:
-            tb = None
     csv_path = out / 'log.csv'
     csv_file = writer = None
     fields = ['step', 'epoch', 'time_s', 'lr', 'clips_per_s', 'data_s', 'step_s', 'loss', 'diffusion', 'dynamics',
@@ -610,15 +629,18 @@ def _train(args: Args, stop_request) -> int:
                 v = validate(model, val_loader, args.val_batches, args.seed, heads_only=args.heads_only)
                 row = row or {'step': step, 'epoch': epoch, 'time_s': round(elapsed, 2), 'lr': lr}
                 row.update({f'val_{k}': x for k, x in v.items() if f'val_{k}' in fields})
-                sample_picture(model, val, args.samples, out / 'samples' / f'step_{step:06d}.png', seed=args.seed)
-                say(f"step {step} held-out loss {v.get('loss', float('nan')):.4f}; sample samples/step_{step:06d}.png")
+                picture, fidelity = sample_picture(model, val, args.samples, out / 'samples' / f'step_{step:06d}.png',
+                                                   seed=args.seed)
+                add_scalars(tb, fidelity, step, prefix='fidelity/')
+                add_image(tb, 'samples/context_truth_imagined', picture, step)
+                say(f"step {step} held-out loss {v.get('loss', float('nan')):.4f}; sample samples/step_{step:06d}.png "
+                    f"(PSNR {fidelity['psnr_db']:.1f} dB, SSIM {fidelity['ssim']:.3f})")
             if is_main and row is not None:
                 writer.writerow(row)
                 csv_file.flush()
-                if tb is not None:
-                    for k, x in row.items():
-                        if k not in ('step', 'epoch') and isinstance(x, (int, float)) and math.isfinite(x):
-                            tb.add_scalar(k, x, step)
+                add_scalars(tb, row, step, skip=('step', 'epoch'))
+                if 'val_loss' in row and not done:   # the curves so far (the last ones at the end)
+                    _plot_log_or_say(csv_path, out / 'loss_curves.png', say)
             if step % args.ckpt_every == 0 or done:
                 save_state()
             if done:
@@ -644,10 +666,7 @@ def _train(args: Args, stop_request) -> int:
                 f'WARNING: parameters differ between ranks: {digests}')
     if is_main:
         csv_file.close()
-        try:
-            plot_log(csv_path, out / 'loss_curves.png')
-        except Exception as exc:  # matplotlib missing or an empty log: the CSV is the record
-            say(f'no loss_curves.png ({type(exc).__name__}: {exc})')
+        _plot_log_or_say(csv_path, out / 'loss_curves.png', say)
         if tb is not None:
             tb.close()
     if world > 1:
