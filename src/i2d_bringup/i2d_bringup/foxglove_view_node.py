@@ -33,6 +33,7 @@ import time
 from typing import Any, Callable
 
 import numpy as np
+from foxglove.websocket import ServerListener
 from geometry_msgs.msg import PoseArray, TwistStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rclpy.node import Node
@@ -224,22 +225,23 @@ class FoxgloveViewNode(Node):
             elif not want and sub is not None:
                 self.destroy_subscription(sub)
                 del self._lazy_subs[topic]
-        if self._road_wanted and self.road is not None and self.watched(fv.SCENE):
+        if self._road_wanted and self.scenario and self.watched(fv.SCENE):
             self._road_wanted = False
+            if self.road is None:   # highway-env's road network of the scenario: ~1 s the first time
+                from i2d_sim_bridge.topdown import RoadLines
+                try:
+                    self.road = RoadLines.from_scenario(self.scenario)
+                except KeyError:
+                    raise BadMessage(f'unknown scenario {self.scenario!r} in sim/status: no road in the scene') from None
             self._log(fv.SCENE, fv.road_update(self.road, self.pose[0] if self.pose else 0))
         self._maybe_imagine()
 
     # ------------------------------------------------------------------------------ topics
     def _on_status(self, msg: StepStatus) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        if msg.scenario != self.scenario:
+        if msg.scenario != self.scenario:   # its road is built when /scene is watched (_watch)
             self.scenario = msg.scenario
             self.road = None
-            from i2d_sim_bridge.topdown import RoadLines
-            try:
-                self.road = RoadLines.from_scenario(msg.scenario)
-            except KeyError:
-                raise BadMessage(f'unknown scenario {msg.scenario!r}: no road in the scene') from None
             self._road_wanted = True
         if msg.episode != self.episode or msg.step == 0:
             if msg.episode != self.episode or self.path.points().shape[0] > 1:
@@ -378,8 +380,9 @@ class FoxgloveViewNode(Node):
             super().destroy_node()
 
 
-class _Listener:
-    """foxglove-sdk ServerListener (its server thread): a new /scene subscriber gets the road."""
+class _Listener(ServerListener):
+    """foxglove-sdk's server callbacks (its server thread): a new /scene subscriber gets the road;
+    the others are the protocol's defaults (nothing)."""
 
     def __init__(self, node: FoxgloveViewNode):
         self.node = node
