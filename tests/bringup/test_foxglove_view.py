@@ -244,3 +244,34 @@ def test_the_shipped_layout_is_generated_and_names_served_channels():
     assert text == layout_json(), 'regenerate: python -m i2d_bringup.foxglove_layout --write docs/foxglove/i2d_layout.json'
     named = set(re.findall(r'"(/[a-z_/]+)', text))
     assert named and named <= set(fv.TOPICS), named - set(fv.TOPICS)
+
+
+def test_drive_video_writes_the_policy_steps_with_their_plans(ros_context, tmp_path):
+    """``drive --video``'s recorder on the same fake graph: one picture per policy step, enlarged,
+    written as an MP4 that OpenCV reads back."""
+    import cv2
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from i2d_bringup.drive_client import QOS
+    from i2d_bringup.episode_video import HEIGHT, EpisodeVideo
+    from ros_helpers import spin_until
+
+    node = Node('drive', context=ros_context)
+    video = EpisodeVideo(node, QOS)
+    graph = FakeGraph(ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(graph.node)
+    try:
+        assert spin_until(ex, lambda: len(video.steps.steps()) >= 3, timeout=20.0)
+        out = video.write(tmp_path / 'episode-1.mp4')
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        graph.node.destroy_node()
+    assert out is not None and out.exists()
+    cap = cv2.VideoCapture(str(out))
+    ok, frame = cap.read()
+    assert ok and frame.shape == (HEIGHT, HEIGHT, 3)
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) >= 3

@@ -33,6 +33,9 @@ recorded, ``imagined.json`` their plans, predicted rewards and pixel errors (``i
 ``--view`` also starts ``foxglove_view``: the graph live in the Foxglove app on
 ``ws://127.0.0.1:<--view-port>`` (layout: ``docs/foxglove/i2d_layout.json``; with ``--imagine``
 it also shows the world model's futures of the current plan).
+
+``--video`` writes ``<run-dir>/episode-<n>.mp4`` per episode: the camera frame of each policy step
+with the plan made there drawn on it (``episode_video.py``).
 """
 from __future__ import annotations
 
@@ -136,6 +139,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='also start foxglove_view: the graph live in the Foxglove app on ws://127.0.0.1:PORT '
                         '(layout docs/foxglove/i2d_layout.json)')
     p.add_argument('--view-port', type=int, default=8765, metavar='PORT', help='--view: the WebSocket port')
+    p.add_argument('--video', action='store_true',
+                   help='write <run-dir>/episode-<n>.mp4: each policy step\'s camera frame with its plan drawn on it')
     p.add_argument('--record', type=Path, default=None, help='write a rosbag2 (mcap) to this path')
     p.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     p.add_argument('--record-topics', nargs='+', default=list(DEFAULT_RECORD_TOPICS))
@@ -284,7 +289,8 @@ def expected_subscriptions(args) -> list[tuple[str, str]]:
         pairs += [('camera/image_raw', 'dpa_policy'), ('sim/status', 'dpa_policy')]
     else:
         pairs += [('sim/status', 'rule_planner'), ('sim/traffic', 'rule_planner')]
-    if getattr(args, 'imagine', False):   # the frames and plans of imagined.png, from the first tick on
+    if getattr(args, 'imagine', False) or getattr(args, 'video', False):
+        # the frames and plans of imagined.png / the videos, from the first tick on
         pairs += [('camera/image_raw', 'drive'), ('plan', 'drive')]
     if args.record is not None:
         pairs += [(t, 'bag_recorder') for t in args.record_topics]
@@ -343,6 +349,20 @@ def write_imagined(client, args, run_dir: Path, result) -> None:
           f'{time.monotonic() - t0:.1f} s' + (f'; failed: {failed}' if failed else '') + ')', flush=True)
 
 
+def write_video(client, video, path: Path) -> None:
+    """``--video``: the episode just ended as a video; a failure of the video costs the run nothing else."""
+    deadline = time.monotonic() + 1.0   # the final tick's frame may still be in flight
+    while not video.steps.has_final() and time.monotonic() < deadline:
+        client._spin(0.05)
+    try:
+        written = video.write(path)
+    except Exception as exc:  # noqa: BLE001  (the metrics matter more than the video)
+        print(f'drive: {path.name} not written: {type(exc).__name__}: {exc}', file=sys.stderr)
+        return
+    print(f'drive: video in {written}' if written else f'drive: {path.name} not written: no camera frame received',
+          flush=True)
+
+
 @entry_point('drive')
 def main(argv=None) -> int:
     args = parse_args(argv)
@@ -369,6 +389,11 @@ def main(argv=None) -> int:
         wmc = args.world_model_config
         client = DriveClient(stack, keep_steps=0 if wmc is None else wmc.past_frames + 1 + wmc.horizon)
         client.watch_stalls(args.stall_timeout, args.mode == 'lockstep')
+        video = None
+        if args.video:
+            from .drive_client import QOS
+            from .episode_video import EpisodeVideo
+            video = EpisodeVideo(client, QOS)
     except BaseException:   # a signal (or an error) while starting: no node is left behind
         rclpy.try_shutdown()
         stack.stop()
@@ -393,6 +418,8 @@ def main(argv=None) -> int:
                   f'{result.sim_time / max(result.wall_time, 1e-9):.1f}x real time, '
                   f'lockstep timeouts {result.lockstep_timeouts})', flush=True)
             driven_steps += policy_steps(result.steps, tpps)
+            if video is not None:
+                write_video(client, video, run_dir / f'episode-{i + 1}.mp4')
             if 0 < args.max_policy_steps <= driven_steps and i + 1 < args.episodes:
                 print(f'drive: {driven_steps} policy steps driven (--max-policy-steps {args.max_policy_steps}): '
                       f'no further episode', flush=True)
