@@ -11,6 +11,7 @@ from i2d_policy import sb3_baselines as sb
 from i2d_policy.actions import DEFAULT_ACTION_SPACE as A
 from i2d_policy.evaluate_policy import run_episodes
 from i2d_policy.policy_env import SimEnvConfig, SimPolicyEnv
+from tb_check import read_tb
 
 SIZE = (32, 32)
 P = 3
@@ -172,6 +173,12 @@ def test_train_writes_curve_and_checkpoint_and_load_gives_identical_actions(tmp_
     assert {'online_steps', 'scenario', 'success_rate', 'route_completion', 'infractions_per_km', 'return_mean',
             'return_std'} <= set(rows[0])
     assert all(int(r['episodes']) == 2 for r in rows)
+    tb = read_tb(out / 'tb')   # TensorBoard, on by default: SB3's own logger, the progress rows, the evaluations
+    assert {'rollout/ep_rew_mean', 'time/fps'} <= set(tb.scalars)   # SB3's (its train/ ones from the 3rd rollout on)
+    assert {'progress/steps_per_s', 'progress/return_mean', 'progress/approx_kl'} <= set(tb.scalars)
+    assert [s for s, _ in tb.scalars['eval/test_traffic/route_completion']] == [0, 32, 64]
+    assert [v for _, v in tb.scalars['eval/test_traffic/route_completion']] == pytest.approx(
+        [float(r['route_completion']) for r in rows if r['scenario'] == 'test_traffic'], abs=1e-3)
     stored = json.load(open(out / 'config.json'))
     assert stored['algo'] == 'ppo' and stored['action_space'] == 'multidiscrete' and stored['cnn'] == 'small'
     assert stored['hyperparams']['n_steps'] == 16 and stored['hyperparams']['gamma'] == 0.99
@@ -193,10 +200,10 @@ def test_train_writes_curve_and_checkpoint_and_load_gives_identical_actions(tmp_
 
 def test_resume_continues_num_timesteps_and_refuses_changes(tmp_path):
     out = tmp_path / 'run'
-    sb.train(tiny_config(algo='dqn', hyperparams=DQN_HP, steps=48, eval_every=0), out, log=quiet,
-             eval_at_start=False)
+    sb.train(tiny_config(algo='dqn', hyperparams=DQN_HP, steps=48, eval_every=0, tensorboard=False), out,
+             log=quiet, eval_at_start=False)
     first = torch.load(out / 'checkpoint.pt', weights_only=True)
-    assert first['num_timesteps'] == 48
+    assert first['num_timesteps'] == 48 and not (out / 'tb').exists()
     with pytest.raises(ValueError, match='exists: continue it with --resume'):
         sb.train(tiny_config(algo='dqn', hyperparams=DQN_HP, steps=96), out, log=quiet)
     with pytest.raises(ValueError, match=r"cannot change \['algo'"):
@@ -209,10 +216,13 @@ def test_resume_continues_num_timesteps_and_refuses_changes(tmp_path):
     assert second['num_timesteps'] == 96 and second['n_calls'] > first['n_calls']
     assert json.loads(second['config'])['hyperparams']['buffer_size'] == 256
     assert any(not torch.equal(first['policy'][k], second['policy'][k]) for k in first['policy'])
-    # the CLI path: resume with only --out / --steps
+    tb = read_tb(out / 'tb')   # the resumed session's events (TensorBoard on again) continue at its steps
+    assert min(s for s, _ in tb.scalars['progress/steps_per_s']) > 48 and 'rollout/exploration_rate' in tb.scalars
+    # the CLI path: resume with only --out / --steps, without TensorBoard: no new event file
     assert sb.main(['train', '--out', str(out), '--resume', '--steps', '112', '--eval-every', '0',
-                    '--eval-episodes', '1', '--eval-seeds', '1', '--eval-envs', '1']) == 0
+                    '--eval-episodes', '1', '--eval-seeds', '1', '--eval-envs', '1', '--no-tensorboard']) == 0
     assert torch.load(out / 'checkpoint.pt', weights_only=True)['num_timesteps'] == 112
+    assert read_tb(out / 'tb').files == tb.files
 
 
 def test_corrupt_or_foreign_checkpoints_are_refused_clearly(tmp_path):

@@ -26,7 +26,9 @@ The pieces:
 - :func:`train`: builds PPO / DQN with SB3's defaults except where a flag (or ``hyperparams``)
   says otherwise, learns for exactly ``steps`` online policy steps (a PPO rollout cut by the budget
   is not trained on), evaluates at budgets (``curve.csv``, ``curve.png``, ``eval_episodes.jsonl``),
-  logs progress (``train_log.csv``) and writes checkpoints atomically.
+  logs progress (``train_log.csv``), writes TensorBoard events (``tb/``: SB3's own logger,
+  ``rollout/`` ``train/`` ``time/``, the ``train_log.csv`` rows as ``progress/`` and the
+  evaluations as ``eval/<scenario>/``; ``--no-tensorboard``: none) and checkpoints atomically.
 - :func:`sb3_plan`: a trained model as a :data:`~i2d_policy.evaluate_policy.PlanFn`.
 
 Security (project rule: never unpickle what a user hands you): SB3's own ``.zip`` save/load
@@ -69,13 +71,14 @@ import torch
 from gymnasium import spaces
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import CSVOutputFormat, KVWriter, Logger
+from stable_baselines3.common.logger import CSVOutputFormat, KVWriter, Logger, TensorBoardOutputFormat
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from stable_baselines3.common.vec_env import VecEnv
 
 from i2d_common.atomic import atomic_torch_save, atomic_write
 from i2d_common.device import resolve_device
 from i2d_common.graceful_stop import GracefulStop, entry_point
+from i2d_common.tensorboard_events import add_scalars, open_writer
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
 
 from .actions import DEFAULT_ACTION_SPACE, ActionSpace
@@ -370,6 +373,8 @@ class BaselineConfig:
     """'auto' (cuda if available), 'cpu', 'cuda', 'cuda:N'."""
     threads: int = 1
     """torch CPU threads."""
+    tensorboard: bool = True
+    """Write TensorBoard events to OUT/tb (SB3's logger, the progress rows, the evaluations)."""
 
     MODEL_FIELDS = ('algo', 'action_space', 'scenarios', 'image_size', 'context_length', 'n_envs', 'seed',
                     'reward_scale', 'cnn', 'hyperparams')
@@ -609,6 +614,14 @@ LOG_FIELDS = ['online_steps', 'wall_s', 'steps_per_s', 'episodes', 'return_mean'
               'approx_kl', 'explained_variance', 'value_loss', 'entropy_loss', 'loss', 'exploration_rate', 'n_updates']
 
 
+class _TensorBoardFormat(TensorBoardOutputFormat):
+    """SB3's TensorBoard output on a writer from :func:`~i2d_common.tensorboard_events.open_writer`
+    (which says clearly what to do when tensorboard does not import)."""
+
+    def __init__(self, writer) -> None:
+        self.writer, self._is_closed = writer, False
+
+
 class _CaptureFormat(KVWriter):
     """Keeps the last values SB3's logger dumped (for the progress line)."""
 
@@ -688,8 +701,10 @@ class _Run:
     """The state of one training session around model.learn (callback side)."""
 
     def __init__(self, cfg: BaselineConfig, out: Path, model: PPO | DQN, env: SimVecEnv, stop: GracefulStop,
-                 next_eval: int, next_log: int, wall_before: float, log: Callable[[str], None]) -> None:
+                 next_eval: int, next_log: int, wall_before: float, log: Callable[[str], None], tb=None) -> None:
         self.cfg, self.out, self.model, self.env, self.stop, self.log = cfg, out, model, env, stop, log
+        self.tb = tb
+        """The TensorBoard writer (None: no events)."""
         self.next_eval, self.next_log = next_eval, next_log
         self.wall_before = wall_before
         self.t0 = time.time()
@@ -750,6 +765,7 @@ class _Run:
             if new:
                 wr.writeheader()
             wr.writerow(row)
+        add_scalars(self.tb, row, n, prefix='progress/', skip=('online_steps',))
         while self.next_log <= n:
             self.next_log += self.cfg.log_every
 
@@ -772,6 +788,8 @@ class _Run:
                                'return_mean': round(s['return_mean'], 3), 'return_std': round(s['return_std'], 3),
                                'wall_s': round(self.wall(), 1)})
             self.log(f'eval @ {n:>8d} ' + format_row(name, s))
+            add_scalars(self.tb, {k: s[k] for k in ('success_rate', 'route_completion', 'infractions_per_km',
+                                                    'return_mean', 'return_std')}, n, prefix=f'eval/{name}/')
         self.evaluated_at.add(n)
         atomic_write(self.out / 'curve.csv', lambda f: f.write(_csv_text(self.curve, CURVE_FIELDS)))
         with open(self.out / 'eval_episodes.jsonl', 'a') as f:
@@ -858,7 +876,7 @@ def train(cfg: BaselineConfig, out: str | Path, resume: bool = False, log: Calla
                              f'and hyperparams {stored.hyperparams})')
         cfg = dataclasses.replace(stored, **{k: getattr(cfg, k) for k in (
             'steps', 'eval_every', 'eval_episodes', 'eval_seeds', 'eval_envs', 'checkpoint_minutes', 'log_every',
-            'device', 'threads')})
+            'device', 'threads', 'tensorboard')})
     else:
         if ckpt_path.exists():
             raise SetupError(f'{ckpt_path} exists: continue it with --resume, or choose another --out')
@@ -869,11 +887,15 @@ def train(cfg: BaselineConfig, out: str | Path, resume: bool = False, log: Calla
     text = json.dumps({**cfg.to_dict(), 'sb3_version': _sb3_version(), 'torch_version': torch.__version__}, indent=1)
     atomic_write(out / 'config.json', lambda f: f.write(text.encode()))
 
+    tb = open_writer(out, cfg.tensorboard, '--no-tensorboard', error=SetupError)
     env = make_training_env(cfg)
     assert env.split == 'train'
     try:
         model = build_model(cfg, env, device)
-        model.set_logger(Logger(str(out), [CSVOutputFormat(str(out / f'sb3_progress{"_resumed" if resume else ""}.csv'))]))
+        formats: list[KVWriter] = [CSVOutputFormat(str(out / f'sb3_progress{"_resumed" if resume else ""}.csv'))]
+        if tb is not None:   # SB3's own records (rollout/, train/, time/) as TensorBoard scalars too
+            formats.append(_TensorBoardFormat(tb))
+        model.set_logger(Logger(str(out), formats))
         next_eval = 0 if eval_at_start else cfg.eval_every
         next_log = cfg.log_every
         wall_before = 0.0
@@ -895,7 +917,7 @@ def train(cfg: BaselineConfig, out: str | Path, resume: bool = False, log: Calla
         if cfg.eval_every > 0 and next_eval > 0:  # settings may have changed on resume
             next_eval = min(next_eval, (model.num_timesteps // cfg.eval_every + 1) * cfg.eval_every)
         with GracefulStop() as stop:
-            run = _Run(cfg, out, model, env, stop, next_eval, next_log, wall_before, log)
+            run = _Run(cfg, out, model, env, stop, next_eval, next_log, wall_before, log, tb)
             n_params = sum(p.numel() for p in model.policy.parameters())
             log(f'{cfg.algo.upper()} {cfg.action_space} on {", ".join(cfg.scenarios)}: {cfg.n_envs} envs, '
                 f'{cfg.image_size[0]}x{cfg.image_size[1]} x {cfg.context_length + 1} frames, {cfg.cnn} CNN, '
@@ -927,6 +949,8 @@ def train(cfg: BaselineConfig, out: str | Path, resume: bool = False, log: Calla
         return {'num_timesteps': int(model.num_timesteps), 'stopped': stopped, 'final_eval': final, 'model': model}
     finally:
         env.close()
+        if tb is not None:
+            tb.close()
 
 
 def _sb3_version() -> str:
@@ -992,6 +1016,8 @@ def _build_parser() -> argparse.ArgumentParser:
     t.add_argument('--log-every', type=int, default=None, help=f'online steps per progress line (default {d.log_every})')
     t.add_argument('--device', default=None, help="'auto' (cuda if available), 'cpu', 'cuda'")
     t.add_argument('--threads', type=int, default=None, help=f'torch CPU threads (default {d.threads})')
+    t.add_argument('--no-tensorboard', action='store_true',
+                   help='write no TensorBoard events (default: OUT/tb; tensorboard --logdir runs/ shows them)')
     for dest, (name, typ, algos) in _HP_FLAGS.items():
         t.add_argument('--' + dest.replace('_', '-'), dest=dest, type=typ, default=None,
                        help=f'SB3 {name} ({algos.upper()}; default: SB3\'s)')
@@ -1030,6 +1056,8 @@ def _config_from_args(args: argparse.Namespace) -> tuple[BaselineConfig, set[str
             hp[name] = v
     if hp:
         given['hyperparams'] = hp
+    if args.no_tensorboard:
+        given['tensorboard'] = False
     return BaselineConfig(**given), set(given)
 
 
