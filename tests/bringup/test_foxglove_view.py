@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import json
 import math
 import struct
@@ -105,20 +106,22 @@ class FakeGraph:
             self.pubs['plan'].publish(nan)
 
 
-@pytest.fixture
-def view(ros_context):
+@contextlib.contextmanager
+def running_view(ctx, *extra_nodes, **params):
+    """The view node (port 0, fast rates, 32 px pictures, ``params``) and the fake graph, spun in a
+    thread with ``extra_nodes``; yields the view node."""
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
     from i2d_bringup.foxglove_view_node import FoxgloveViewNode
 
-    node = FoxgloveViewNode(context=ros_context, parameter_overrides=[
-        Parameter('port', value=0), Parameter('image_rate', value=100.0), Parameter('scene_rate', value=100.0),
-        Parameter('overlay_height', value=32)])
-    graph = FakeGraph(ros_context)
-    ex = SingleThreadedExecutor(context=ros_context)
-    ex.add_node(node)
-    ex.add_node(graph.node)
+    values = dict(port=0, image_rate=100.0, scene_rate=100.0, overlay_height=32, **params)
+    node = FoxgloveViewNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    graph = FakeGraph(ctx)
+    nodes = [node, graph.node, *extra_nodes]
+    ex = SingleThreadedExecutor(context=ctx)
+    for n in nodes:
+        ex.add_node(n)
     stop = threading.Event()
 
     def spin():
@@ -131,11 +134,16 @@ def view(ros_context):
     finally:
         stop.set()
         thread.join(5)
-        ex.remove_node(node)
-        ex.remove_node(graph.node)
-        node.destroy_node()
-        graph.node.destroy_node()
+        for n in nodes:
+            ex.remove_node(n)
+            n.destroy_node()
         ex.shutdown()
+
+
+@pytest.fixture
+def view(ros_context):
+    with running_view(ros_context) as node:
+        yield node
 
 
 def protobuf_class(channel: dict):
@@ -275,3 +283,36 @@ def test_drive_video_writes_the_policy_steps_with_their_plans(ros_context, tmp_p
     ok, frame = cap.read()
     assert ok and frame.shape == (HEIGHT, HEIGHT, 3)
     assert cap.get(cv2.CAP_PROP_FRAME_COUNT) >= 3
+
+
+def test_imagined_futures_of_the_current_plan_as_a_strip(ros_context):
+    """With a world model serving world_model/imagine (here a stand-in answering 3 frames), a client
+    watching /world_model/imagined gets the current frame and the imagined ones side by side."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+
+    from i2d_bringup import foxglove_view as fv
+    from i2d_interfaces.srv import ImagineFutures
+
+    asked = []
+
+    def imagine(req, resp):
+        asked.append((len(req.context), req.context[-1].width, len(req.trajectory.poses)))
+        resp.frames = [Image(height=SIZE, width=SIZE, encoding='rgb8', step=3 * SIZE, data=bytes([40 * k]) * (3 * SIZE * SIZE))
+                       for k in range(3)]
+        resp.rewards = [1.0, 0.5, 0.25]
+        resp.success = True
+        return resp
+
+    wm = Node('diffdreamer', context=ros_context)
+    wm.create_service(ImagineFutures, 'world_model/imagine', imagine)
+    with running_view(ros_context, wm, imagine_period=0.1, imagine_context_frames=2, imagine_width=SIZE,
+                      imagine_height=SIZE) as view:
+        info, channels, got = asyncio.run(watch(view.port, 20.0, {fv.IMAGINED, fv.IMAGINED_REWARDS}))
+    assert {fv.IMAGINED, fv.IMAGINED_REWARDS} <= set(got), sorted(got)
+    assert asked and asked[0] == (2, SIZE, 9)
+    by_topic = {c['topic']: c for c in channels}
+    img = protobuf_class(by_topic[fv.IMAGINED]).FromString(got[fv.IMAGINED][-1])
+    assert (img.height, img.width) == (2 * SIZE, 2 * (4 * SIZE + 6 + 2 + 2))   # the current frame + 3, scale 2
+    rewards = json.loads(got[fv.IMAGINED_REWARDS][-1])
+    assert rewards['rewards'] == [1.0, 0.5, 0.25] and rewards['sum'] == 1.75
