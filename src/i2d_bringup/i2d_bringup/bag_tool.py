@@ -6,6 +6,11 @@
                                              prints them, each after a ``# <log time>`` line;
                                              images summarised (size, encoding, pixel statistics)
 
+    topic bag recover PARTIAL [OUT]          a complete bag (default ``<output>.recovered``) of
+                                             what a killed recorder left in ``<output>.partial``:
+                                             every message of its complete mcap chunks; prints
+                                             the count per topic and the time span
+
 ``BAG`` is a bag directory (``metadata.yaml`` and its ``.mcap`` / ``.db3`` file), or one ``.mcap``
 or ``.db3`` file. Read with ``rosbags`` and the message definitions stored in the bag (no ROS
 installation or typestore needed); an mcap bag's chunk compression is read with ``mcap``. No DDS.
@@ -221,9 +226,26 @@ def cmd_echo(args) -> int:
     return 0
 
 
+def cmd_recover(args) -> int:
+    from i2d_sim_bridge.bag_recovery import NotMcapError, format_report, recover_bag
+    from i2d_sim_bridge.bag_writer import BagExistsError
+
+    try:
+        report = recover_bag(args.partial, args.out)
+    except (NotMcapError, FileNotFoundError, BagExistsError) as exc:
+        print(f'topic bag recover: {exc}', file=sys.stderr)
+        return 1
+    except Exception as exc:
+        print(f'topic bag recover: cannot recover {args.partial}: {type(exc).__name__}: {exc}',
+              file=sys.stderr)
+        return 1
+    print(format_report(report))
+    return 0
+
+
 def add_parsers(sub, non_negative_int, default_truncate: int) -> None:
     """The ``bag`` subcommand with ``info`` and ``echo`` on ``topic``'s subparsers."""
-    bag = sub.add_parser('bag', help='what a recorded bag holds (info, echo)')
+    bag = sub.add_parser('bag', help='what a recorded bag holds (info, echo); recover a killed one')
     bag_sub = bag.add_subparsers(dest='bag_command', required=True)
     p = bag_sub.add_parser('info', help='topics, types, counts, duration, size (ros2 bag info)')
     p.add_argument('bag', help='bag directory, or its .mcap / .db3 file')
@@ -237,3 +259,11 @@ def add_parsers(sub, non_negative_int, default_truncate: int) -> None:
                    help=f'elements of arrays / characters of strings shown (default '
                         f'{default_truncate}, 0 = all; image data is always summarised)')
     p.set_defaults(handler=cmd_echo, needs_ros=False)
+    p = bag_sub.add_parser('recover', help='a complete bag of what a killed recorder left '
+                                           '(<output>.partial): every complete mcap chunk')
+    p.add_argument('partial', help='the unfinished bag: <output>.partial, the directory in it, '
+                                   'or its .mcap file (only read)')
+    p.add_argument('out', nargs='?', default=None,
+                   help='the bag to write (refused if it exists; default <output>.recovered '
+                        'beside the .partial)')
+    p.set_defaults(handler=cmd_recover, needs_ros=False)

@@ -7,8 +7,9 @@
     topic hz TOPIC [--window N] [--duration S]
                                              receive rate: average, min/max/std dev of the interval
     topic bag info BAG                       a recorded bag's topics, types, counts, duration, size
-    topic bag echo BAG TOPIC [-n N]          a recorded topic's messages (images summarised);
-                                             both in :mod:`i2d_bringup.bag_tool`, without DDS
+    topic bag echo BAG TOPIC [-n N]          a recorded topic's messages (images summarised)
+    topic bag recover PARTIAL [OUT]          a complete bag of what a killed recorder left;
+                                             the three in :mod:`i2d_bringup.bag_tool`, without DDS
 
 Also ``python -m i2d_bringup.topic_tool ...``. The process applies the stack's loopback DDS
 settings itself (keeping the caller's ROS_DOMAIN_ID). Types are taken from the graph and imported

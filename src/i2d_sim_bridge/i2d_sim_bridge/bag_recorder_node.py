@@ -13,6 +13,12 @@ The bag is written in ``<output>.partial/`` and moved to ``<output>`` when the n
 (Ctrl-C, SIGTERM or shutdown: ``spin_node`` calls ``destroy_node``). Before closing, the messages
 already delivered to the subscriptions but not yet taken are written too.
 
+Killed (SIGKILL, a crash, out of memory), the node leaves ``<output>.partial/<name>/<name>.mcap``
+without summary or ``metadata.yaml``: every mcap chunk finished before the kill is in it, and
+``flush_interval`` (1 s) bounds how old the chunk being filled can get, so the kill loses about the
+last second of recording (without it: up to a 1 MiB chunk, many seconds of a drive).
+``topic bag recover <output>.partial`` writes a complete bag of what is in the file.
+
     bag_recorder --ros-args -p topics:="['camera/image_raw', 'sim/status']" -p output:=runs/bag1
 """
 from __future__ import annotations
@@ -46,6 +52,10 @@ class RecorderConfig:
     discovery_period: float = 0.2
     """Seconds between looks at the graph for topics that are not there yet (also the longest
     a SIGTERM waits to be handled when no message arrives)."""
+    flush_interval: float = 1.0
+    """Seconds after which the messages written since the last flush are put into the file (the
+    mcap chunk being filled is finished early): about what a SIGKILL can lose. 0 = chunks end by
+    size only (1 MiB)."""
 
 
 SPECS = (
@@ -56,6 +66,9 @@ SPECS = (
               range=(1, 1_000_000), read_only=True),
     ParamSpec('discovery_period', 'seconds between looks at the graph for topics not there yet',
               range=(0.01, 1.0), read_only=True),
+    ParamSpec('flush_interval', 'seconds after which recorded messages are put into the file '
+              '(the mcap chunk being filled is finished early): about what a kill can lose; '
+              '0 = chunks end by size only', range=(0.0, 3600.0), read_only=True),
 )
 
 
@@ -106,7 +119,8 @@ class BagRecorderNode(Node):
         writer.set_custom_data('i2d.timestamps', 'receive time in ns, node clock: '
                                + ('simulation time (use_sim_time)' if sim else 'system time'))
         self._bag = ThreadedBagWriter(  # opens it; refuses an existing output
-            writer, on_error=lambda text: self.get_logger().error(
+            writer, flush_interval=self.config.flush_interval,
+            on_error=lambda text: self.get_logger().error(
                 f'bag write failed: {text}', throttle_duration_sec=5.0))
         self._closed_path = None
         self._discovery_timer = None

@@ -10,11 +10,17 @@ channel metadata), so that ``mcap``'s readers, ``mcap-ros2-support`` and Foxglov
 Crash safety: a bag for ``<output>`` is written inside ``<output>.partial/`` and moved to
 ``<output>`` only by :meth:`BagWriter.close`. A bag whose writer was never closed (the process was
 killed) stays in ``<output>.partial/``; an existing ``<output>`` or ``<output>.partial`` is never
-overwritten (:class:`BagExistsError`).
+overwritten (:class:`BagExistsError`). Such a bag has no ``metadata.yaml`` and its ``.mcap`` no
+summary; its complete chunks are made into a bag again by :func:`.bag_recovery.recover_bag`
+(``topic bag recover``). What reaches the file is bounded in time by :meth:`BagWriter.flush`
+(mcap: the chunk being filled is finished early), which ``ThreadedBagWriter`` calls every
+``flush_interval`` seconds while messages come in: a SIGKILL then loses at most about that much of
+the recording instead of a whole chunk (1 MiB). An sqlite3 bag is committed at close only
+(rosbags' writer): a killed one keeps no message.
 
 ``ThreadedBagWriter`` wraps a ``BagWriter`` for callers that receive messages in callbacks (the
-bag_recorder node): ``write`` only appends to a queue, a writer thread does the file I/O, and
-``close`` writes everything queued before it finishes the bag.
+bag_recorder node): ``write`` only appends to a queue, a writer thread does the file I/O (and the
+periodic flush), and ``close`` writes everything queued before it finishes the bag.
 
     with BagWriter('/tmp/run1', 'mcap') as bag:
         bag.add_topic('/sim/status', 'i2d_interfaces/msg/StepStatus')
@@ -25,6 +31,7 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -132,6 +139,16 @@ class BagWriter:
             pass
         return final
 
+    def flush(self) -> None:
+        """Put everything written so far into the file (mcap: finish the chunk being filled, then
+        flush the file; sqlite3: nothing, rosbags commits at close). A process killed afterwards
+        leaves these messages in ``<output>.partial/`` for ``topic bag recover``."""
+        if self._writer is None:
+            raise RuntimeError('bag is not open')
+        flush = getattr(self._writer.storage, 'flush', None)
+        if flush is not None:
+            flush()
+
     def abort(self) -> None:
         """Give up the bag (after an error): it stays, unfinished, in ``<output>.partial/``."""
         writer, self._writer = self._writer, None
@@ -237,11 +254,20 @@ class ThreadedBagWriter:
         bag = ThreadedBagWriter(BagWriter('/tmp/run1', 'sqlite3'))
     """
 
-    def __init__(self, writer: BagWriter, *, poll_s: float = 0.005,
+    def __init__(self, writer: BagWriter, *, poll_s: float = 0.005, flush_interval: float = 0.0,
                  on_error: Callable[[str], None] | None = None):
+        """``flush_interval`` > 0: :meth:`BagWriter.flush` once the oldest message written since
+        the last flush is that many seconds old (so a message is in the file at most about
+        ``flush_interval`` after it was queued); 0: chunks end by size only."""
         if writer.is_open:
             raise RuntimeError('give ThreadedBagWriter a BagWriter that is not open yet')
+        if not flush_interval >= 0.0:
+            raise ValueError(f'flush_interval must be >= 0, got {flush_interval}')
         self._writer = writer
+        self._flush_interval = float(flush_interval)
+        self._unflushed_since: float | None = None
+        self.flushes = 0
+        """Flushes done by the writer thread (for tests and statistics)."""
         self._queue: collections.deque = collections.deque()
         self._poll_s = poll_s
         self._on_error = on_error
@@ -325,11 +351,26 @@ class ThreadedBagWriter:
             try:
                 if item[0] == 'msg':
                     self._writer.write(item[1], item[2], item[3])
+                    if self._unflushed_since is None:
+                        self._unflushed_since = time.monotonic()
+                    else:  # a long burst: flush on time inside it too
+                        self._maybe_flush()
                 else:
                     _, topic, msgtype, msgdef, type_hash, qos = item
                     self._writer.add_topic(topic, msgtype, msgdef, type_hash, qos)
             except Exception as exc:  # keep writing the other messages
                 self._report(f'{item[0]} {item[1]}: {exc}')
+
+    def _maybe_flush(self) -> None:
+        since = self._unflushed_since
+        if (self._flush_interval > 0.0 and since is not None
+                and time.monotonic() - since >= self._flush_interval):
+            self._unflushed_since = None
+            try:
+                self._writer.flush()
+                self.flushes += 1
+            except Exception as exc:  # a full disk...: said; the next message tries again
+                self._report(f'flush: {exc}')
 
     def _report(self, text: str) -> None:
         if len(self.errors) < 100:
@@ -355,6 +396,7 @@ class ThreadedBagWriter:
             # never got to close() -- an exception, a second Ctrl-C -- still gets a complete bag.
             while not self._stop.is_set() and main.is_alive():
                 self._drain()
+                self._maybe_flush()
                 self._stop.wait(self._poll_s)
             self._accepting = False
             self._drain()  # what was queued before close() stopped the writes

@@ -17,6 +17,12 @@ profile asks:
   channels, statistics, chunk and metadata indexes, summary offsets) with its CRC; a data-section
   CRC as well.
 
+Until ``close`` the file holds the header and every chunk finished so far, each followed by its
+message indexes; the chunk being filled is in memory only. :meth:`McapStorage.flush` finishes it
+early (``mcap.writer.Writer.flush``: a shorter chunk, then the file flushed), so that a process
+killed without ``close`` loses no more than what came after the last flush; ``topic bag recover``
+(:mod:`.bag_recovery`) makes a complete bag of such a file.
+
 The storage protocol is rosbags' (``rosbags.rosbag2.writer.StorageWriter``): ``path``,
 ``add_msgtype``, ``add_connection``, ``write``, ``close(version, metadata)``, ``abort``. rosbags'
 own mcap writer leaves every CRC zero, the channels without ``topic_type_hash``, the metadata
@@ -96,6 +102,11 @@ class McapStorage:
     def write(self, connection: Any, timestamp: int, data: bytes | memoryview) -> None:
         self._writer.add_message(channel_id=self._channels[connection.id], log_time=timestamp,
                                  data=data, publish_time=timestamp)
+
+    def flush(self) -> None:
+        """Finish the chunk being filled (if it holds a message) and flush the file to the OS: what
+        was written so far survives the process (no fsync: a power cut may still lose it)."""
+        self._writer.flush()
 
     def close(self, version: int, metadata: str) -> None:
         """The ``rosbag2`` metadata record, the last chunk, the summary and the footer."""
