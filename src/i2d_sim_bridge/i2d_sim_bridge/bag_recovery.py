@@ -21,7 +21,9 @@ only read.
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
+import struct
 from pathlib import Path
 
 from .bag_writer import PARTIAL_SUFFIX, BagWriter, partial_path
@@ -165,17 +167,28 @@ def recover_bag(path: str | Path, output: str | Path | None = None) -> RecoveryR
                 s[1], s[2] = min(s[1], rec.log_time), max(s[2], rec.log_time)
 
     with source.open('rb') as f:
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=True)
+        f.seek(len(MCAP_MAGIC))   # checked above; the reader starts at the first record
+        reader = StreamReader(f, skip_magic=True, emit_chunks=True, validate_crcs=True)
         writer.open()
         try:
             records = iter(reader.records)
             while True:
+                # mcap's stream reader takes a record cut short for a shorter one: look at the
+                # record's declared length first, and stop at a record the file ends inside.
+                pos = f.tell()
+                if pos == total:
+                    break
+                prefix = os.pread(f.fileno(), 9, pos)
+                length = struct.unpack('<Q', prefix[1:])[0] if len(prefix) == 9 else None
+                if length is None or pos + 9 + length > total:
+                    stop = f'end of file inside the record at byte {pos} ({total - pos} bytes lost)'
+                    break
                 try:
                     rec = next(records)
                     inner = breakup_chunk(rec, validate_crc=True) if isinstance(rec, Chunk) else None
                 except StopIteration:
                     break
-                except Exception as exc:  # the file ends inside this record, or it is damaged
+                except Exception as exc:  # a damaged record (CRC, compression, fields)
                     stop = _stop_reason(exc, kept_to, total)
                     break
                 if isinstance(rec, Footer):
@@ -223,13 +236,7 @@ def _add_topic(writer: BagWriter, channel, schemas: dict, parse_qos) -> str:
 
 
 def _stop_reason(exc: Exception, kept_to: int, total: int) -> str:
-    from mcap.exceptions import EndOfFile
-
-    if isinstance(exc, EndOfFile) and kept_to == total:
-        return 'end of file'
-    if isinstance(exc, EndOfFile):
-        return f'end of file inside the record at byte {kept_to} ({total - kept_to} bytes lost)'
-    return f'record at byte {kept_to} of {total}: {type(exc).__name__}: {exc}'
+    return f'the record at byte {kept_to} of {total}: {type(exc).__name__}: {exc}'
 
 
 def format_report(r: RecoveryReport) -> str:

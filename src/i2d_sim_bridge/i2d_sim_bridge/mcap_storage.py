@@ -76,6 +76,7 @@ class McapStorage:
             self._writer.start(profile='ros2', library=(
                 f'i2d_sim_bridge.bag_writer; mcap-python {version("mcap")}, '
                 f'rosbags {version("rosbags")}'))
+            self._file.flush()   # a file killed before its first chunk is still MCAP
         except BaseException:
             self._file.close()
             raise
