@@ -14,6 +14,7 @@ import torch
 
 from i2d_bringup import train_i2d as T
 from i2d_bringup.drive import DEFAULT_TICKS_PER_POLICY_STEP, policy_steps
+from tb_check import read_tb
 
 
 class Stop:
@@ -169,6 +170,17 @@ def test_one_iteration_through_the_graph_stopped_and_resumed_at_every_stage(fini
     assert not left, f'processes left running: {left}'
     assert not list(out.rglob('.*.tmp')), 'temporary files left behind'
 
+    # TensorBoard (on by default): every stage's record against the online steps, the trainers' own events
+    tb = read_tb(out / 'tb')
+    for tag in ('collect/online_steps', 'collect/route_completion', 'world_model/loss', 'policy/imagined_return',
+                'policy/ppo_iterations', 'evaluate/route_completion', 'evaluate/seconds'):
+        assert [s for s, _ in tb.scalars[tag]] == [state['online_steps']], tag
+    assert tb.scalars['evaluate/route_completion'][0][1] == pytest.approx(float(rows[0]['route_completion']))
+    wm = read_tb(out / 'world_model' / 'tb')   # the warm start's two sessions (stopped at step 1, resumed to 3)
+    assert [s for s, _ in wm.scalars['loss']] == [1, 2, 3] and wm.images['samples/context_truth_imagined']
+    dpa = read_tb(out / 'dpa' / 'tb')          # imagined frames with the plans sampled on them
+    assert [s for s, _ in dpa.scalars['env_steps']] == [4, 8] and dpa.images['rollout/frames_and_plans']
+
 
 def test_a_second_iteration_continues_both_models(finished_run, tmp_path, monkeypatch):
     """A resumed run with a larger budget: iteration 2 trains the world model N_world more steps
@@ -188,8 +200,9 @@ def test_a_second_iteration_continues_both_models(finished_run, tmp_path, monkey
     resets = []
     monkeypatch.setattr(T.IterationEnv, 'reset', lambda self, seed=None: resets.append(seed) or self.env.reset(seed))
     online = json.loads((out / T.STATE_NAME).read_text())['online_steps']
+    events = sorted(out.rglob('events.out.tfevents.*'))
     cfg, resume, _ = T.resolve_config(['--run.out_dir', str(out), '--resume', '--budget.total_online', str(2 * online),
-                                       '--evaluate.every', '0'])
+                                       '--evaluate.every', '0', '--run.tensorboard', 'false'])
     assert resume and cfg.budget.total_online == 2 * online
     result = T.train_i2d(cfg, Stop(), resume=True)
     assert result['finished'] and result['iteration'] == 2 and result['online_steps'] == 2 * online
@@ -200,6 +213,7 @@ def test_a_second_iteration_continues_both_models(finished_run, tmp_path, monkey
     assert [int(r['iteration']) for r in csv_rows(out / 'dpa' / 'train_log.csv')] == [1, 2, 3, 4]
     assert resets == [T.tiny().run.seed * 1_000_003 + 2]   # iteration 1's env state was not restored
     assert len(csv_rows(out / T.CURVE_CSV)) == 2
+    assert sorted(out.rglob('events.out.tfevents.*')) == events   # run.tensorboard false: no stage wrote any
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -40,7 +40,10 @@ on stdout), ``bags/`` (B), ``collect/`` (drive's logs per call), ``world_model/`
 checkpoint.pt, train_log.csv, learning_curve.png), ``policies/dpa_iNNNN.pt`` (the DPA after
 iteration N; 0 = the random initialisation) and ``world_models/wm_iNNNN.pt`` (kept every
 ``run.keep_every`` iterations and the latest), ``eval/iNNNN/``, ``logs/`` (each stage's own
-output), ``curve.csv`` / ``curve.png``.
+output), ``curve.csv`` / ``curve.png``, and TensorBoard events (``run.tensorboard``, on by default):
+``tb/`` (every stage's record, ``<stage>/<number>``, against the online steps), ``world_model/tb``
+(its losses, fidelity and sample pictures) and ``dpa/tb`` (PPO's log and imagined frames with the
+plans sampled on them); ``tensorboard --logdir <run folder>`` shows the three together.
 
 Resumable at any point: a stage either completes and is recorded in ``state.json`` or it is
 resumed (the world model from its ``train_state.pt``, the DPA from its checkpoint, both written
@@ -73,6 +76,7 @@ from typing import Any, Callable
 
 from i2d_common.atomic import atomic_write
 from i2d_common.graceful_stop import GracefulStop, entry_point
+from i2d_common.tensorboard_events import add_scalars, open_writer
 from i2d_policy.train_dpa import TrainConfig
 from i2d_policy.train_dpa import _leaf_fields as _dpa_leaf_fields, _scalar_parser  # one CLI for both trainers
 
@@ -83,8 +87,9 @@ STAGES = ('collect', 'world_model', 'policy', 'evaluate')
 """The stages of one iteration, in Algorithm 1's order."""
 COLLECT_RANK = 20_000
 """Episode-schedule rank of the collection episodes (train split, apart from train_dpa's sub-envs)."""
-RESUME_MAY_CHANGE = ('budget.', 'evaluate.', 'run.quiet', 'run.keep_every', 'run.out_dir',
+RESUME_MAY_CHANGE = ('budget.', 'evaluate.', 'run.quiet', 'run.keep_every', 'run.out_dir', 'run.tensorboard',
                      'dpa.run.device', 'dpa.run.threads', 'dpa.run.quiet', 'dpa.run.checkpoint_every',
+                     'dpa.run.tensorboard',
                      'dpa.run.plot_every', 'world_model.device', 'world_model.threads', 'world_model.log_every',
                      'world_model.eval_every', 'world_model.ckpt_every', 'collect.episode_timeout',
                      'collect.connect_timeout')
@@ -291,6 +296,9 @@ class RunConfig:
     iterations (and iteration 0 and the latest); 1 = all."""
     quiet: bool = False
     """No progress lines on stdout (progress.log is still written)."""
+    tensorboard: bool = True
+    """TensorBoard events: tb/ (every stage's record against the online steps) and the trainers' own in
+    world_model/tb and dpa/tb (false = none of them; dpa.run.tensorboard false turns off the DPA's alone)."""
 
 
 @dataclass
@@ -626,6 +634,8 @@ class Run:
         self.logs = self.dir / 'logs'
         self.state_path = self.dir / STATE_NAME
         self._print = log or (lambda line: print(line, flush=True))
+        self.tb = None
+        """train_i2d's TensorBoard writer on tb/ (None: no events), opened by :func:`train_i2d`."""
         if resume:
             if not self.state_path.exists():
                 raise TrainI2DError(f'--resume: {self.dir} has no {STATE_NAME}: nothing to continue')
@@ -733,6 +743,11 @@ class Run:
     def say(self, line: str) -> None:
         with open(self.dir / PROGRESS_NAME, 'a') as f:
             f.write(line + '\n')
+        if not self.cfg.run.quiet:
+            self._print(line)
+
+    def note(self, line: str) -> None:
+        """A line on stdout only (not in progress.log, which keeps one line per finished stage)."""
         if not self.cfg.run.quiet:
             self._print(line)
 
@@ -920,7 +935,7 @@ def world_model_args(run: Run, steps: int, resume: bool):
                 grad_clip=w.grad_clip, steps=int(steps), val_episodes=w.val_episodes, log_every=w.log_every,
                 eval_every=w.eval_every, ckpt_every=w.ckpt_every, seed=run.cfg.run.seed, device=w.device,
                 threads=w.threads, resume=resume, init_from='' if resume else w.init_from, plan_warp=w.plan_warp,
-                trajectory=w.trajectory, traj_dropout=w.traj_dropout)
+                trajectory=w.trajectory, traj_dropout=w.traj_dropout, tensorboard=run.cfg.run.tensorboard)
 
 
 def world_model_step(run: Run) -> int:
@@ -1061,7 +1076,8 @@ def dpa_stage_config(run: Run, iterations: int):
     """train_dpa's TrainConfig of a policy stage: the run's, continued to ``iterations`` PPO iterations."""
     d = run.cfg.dpa
     cfg = dataclasses.replace(d, run=dataclasses.replace(d.run, iterations=int(iterations), out_dir=str(run.dpa_dir),
-                                                         resume='auto', seed=run.cfg.run.seed, eval_episodes=0))
+                                                         resume='auto', seed=run.cfg.run.seed, eval_episodes=0,
+                                                         tensorboard=d.run.tensorboard and run.cfg.run.tensorboard))
     cfg.check()
     return cfg
 
@@ -1227,6 +1243,8 @@ def _summary_line(run: Run, stage: str, rec: dict[str, Any]) -> str:
 
 STAGE_TITLES = {'collect': '(1) collect', 'world_model': '(2) world model', 'policy': '(3) policy',
                 'evaluate': '(4) evaluate'}
+STAGE_LOGGED = ('world_model', 'policy', 'evaluate')
+"""The stages whose trainer writes its progress lines into logs/ (the collection's drive runs quiet)."""
 
 
 def run_stage(run: Run, it: int, stage: str, fn: Callable[[Run, int, Any], dict[str, Any]], stop_request: Any) -> None:
@@ -1236,6 +1254,9 @@ def run_stage(run: Run, it: int, stage: str, fn: Callable[[Run, int, Any], dict[
         return
     if stop_request is not None and stop_request.requested:
         raise StageStopped(f'before {stage}')
+    if stage in STAGE_LOGGED:   # a long stage: where its own progress lines (rate, ETA) go meanwhile
+        run.note(f'[train_i2d] it {it:3d} {stage.replace("_", " ")}: its progress lines go to '
+                 f'{run.rel(run.stage_log(it, stage))}')
     t0 = time.monotonic()
     try:
         rec = fn(run, it, stop_request)
@@ -1249,6 +1270,7 @@ def run_stage(run: Run, it: int, stage: str, fn: Callable[[Run, int, Any], dict[
     run.record(stage, rec)
     b = run.cfg.budget
     online = run.state['online_steps']
+    add_scalars(run.tb, rec, online, prefix=f'{stage}/')
     run.say(f'[train_i2d] it {it:3d}/{run.iterations_planned()} {STAGE_TITLES[stage]:<15} | '
             f'{_summary_line(run, stage, rec)} | online {online}/{b.total_online} | ETA {_fmt_time(run.eta())}')
 
@@ -1263,6 +1285,7 @@ def train_i2d(cfg: I2DConfig, stop_request: Any = None, resume: bool = False,
     ``{'finished': bool, 'iteration', 'online_steps', 'stopped': where or None, 'run_dir'}``."""
     cfg.check()
     run = Run(cfg, resume, log)                      # B, the run folder, what is already done
+    run.tb = open_writer(run.dir, cfg.run.tensorboard, '--run.tensorboard false', error=TrainI2DError)
     initial_policy(run)                               # "Initialize: randomly initialized policy"
     run.say(f'[train_i2d] {"resumed" if resume else "started"} {run.dir}: iteration {run.iteration}, '
             f'{run.state["online_steps"]}/{cfg.budget.total_online} online steps'
@@ -1282,6 +1305,9 @@ def train_i2d(cfg: I2DConfig, stop_request: Any = None, resume: bool = False,
                 f'continue with: train_i2d --run.out_dir {run.dir} --resume')
         return {'finished': False, 'iteration': run.iteration, 'online_steps': run.state['online_steps'],
                 'stopped': str(exc), 'run_dir': str(run.dir)}
+    finally:
+        if run.tb is not None:
+            run.tb.close()
     run.state['finished'] = True
     run.save()
     run.say(f'[train_i2d] done: {run.iteration - 1} iterations, {run.state["online_steps"]} online steps in '
