@@ -2,11 +2,13 @@
 
 drive must name the node that died, with its exit code, exit non-zero within a bound, leave no
 process behind, and the bag recorded until then must open with rosbags holding every tick of the
-episodes driven so far in order; when the recorder itself is the one killed, what a SIGKILL leaves
-of an MCAP file is measured in ``test_a_killed_recorder_leaves_a_bag_that_recovers``.
+episodes driven so far in order; when the recorder itself is the one killed, its unfinished bag
+holds every tick up to its flush bound before the kill and ``topic bag recover`` makes a bag of it
+(``test_a_killed_recorder_leaves_a_bag_that_recovers``).
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -42,3 +44,71 @@ def test_a_node_killed_mid_episode_is_named_and_the_bag_holds_every_tick(tmp_pat
     if metrics['partial'] is not None:   # the episode the death cut short, as far as it got
         assert metrics['partial']['end_reason'] == 'node_died', metrics['partial']
     print(f'{node} killed: drive exited {took:.1f} s later; {len(metrics["episodes"])} episodes done')
+
+
+RECORDER_FLUSH_S = 1.0
+"""The recorder's ``flush_interval`` (its default, which drive keeps): what a SIGKILL may lose."""
+
+
+def test_a_killed_recorder_leaves_a_bag_that_recovers(tmp_path):
+    """kill -9 of bag_recorder mid-drive: drive names it and exits 1, ``<bag>.partial`` is left, and
+    ``topic bag recover`` makes of it a bag rosbags opens, each episode's ticks contiguous from 0,
+    up to within the recorder's flush bound of the kill. The ticks are held still for the bound
+    and a margin before the kill (the bridge SIGSTOPped), so "before the kill" is exact under any
+    load: every tick drive saw (metrics.json) was received that long before the kill and must be
+    in the bag. Without the flush the chunk being filled (~2 s of a drive) would be lost."""
+    import hashlib
+    import subprocess
+    import sys
+
+    from i2d_common.dds import ros_environment
+    from test_graph import read_bag
+
+    proc, lines = start_drive(tmp_path, '--mode', 'lockstep')
+    time.sleep(4.0)   # drive a few policy steps
+    bridge = _child_pid(proc.pid, 'sim_bridge')
+    recorder = _child_pid(proc.pid, 'bag_recorder')
+    os.kill(bridge, signal.SIGSTOP)
+    try:
+        time.sleep(RECORDER_FLUSH_S + 2.0)
+        os.kill(recorder, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=EXIT_WITHIN_S + 60)
+    finally:
+        try:
+            os.kill(bridge, signal.SIGCONT)   # drive continues it to stop it; in case it did not
+        except ProcessLookupError:
+            pass
+    assert proc.returncode == 1, ''.join(lines) + out
+    assert 'Traceback' not in out, out
+    assert 'node bag_recorder exited with code -9' in out, out
+    left = subprocess.run(['pgrep', '-f', str(tmp_path)], capture_output=True, text=True).stdout.split()
+    assert not left, f'processes left running: {left}'
+    # what the kill left: no bag, its unfinished .partial (no metadata.yaml, no mcap summary)
+    partial = tmp_path / 'bag.partial'
+    mcap = partial / 'bag' / 'bag.mcap'
+    assert not (tmp_path / 'bag').exists() and mcap.is_file()
+    assert not (partial / 'bag' / 'metadata.yaml').exists()
+    before = hashlib.sha256(mcap.read_bytes()).hexdigest()
+
+    rec = subprocess.run([sys.executable, '-m', 'i2d_bringup.topic_tool', 'bag', 'recover', str(partial)],
+                         env=ros_environment(), capture_output=True, text=True, timeout=120)
+    assert rec.returncode == 0, rec.stdout + rec.stderr
+    assert 'time span:' in rec.stdout and '/sim/status' in rec.stdout, rec.stdout
+    assert hashlib.sha256(mcap.read_bytes()).hexdigest() == before   # the input only read
+    bag = read_bag(tmp_path / 'bag.recovered')
+    by_episode: dict[int, list[int]] = {}
+    for s in bag['sim/status']:
+        by_episode.setdefault(s.episode, []).append(s.step)
+    for episode, steps in by_episode.items():
+        assert steps == list(range(len(steps))), (episode, steps[:20])
+    assert list(by_episode) == sorted(by_episode)
+
+    metrics = json.loads((tmp_path / 'run' / 'metrics.json').read_text())
+    assert metrics['partial'] is None or metrics['partial']['end_reason'] == 'node_died', metrics['partial']
+    episodes = metrics['episodes'] + ([metrics['partial']] if metrics['partial'] else [])
+    seen = sum(ep['steps'] + 1 for ep in episodes)   # each episode's reset tick and its steps
+    recorded = len(bag['sim/status'])
+    assert len(by_episode) == len(episodes), (by_episode.keys(), episodes)
+    # every tick drive saw, but at most the one the freeze may have caught in flight
+    assert seen - 1 <= recorded <= seen, (recorded, seen, rec.stdout)
+    print(f'recorder killed: {recorded} of {seen} ticks recovered\n{rec.stdout}')
