@@ -46,3 +46,13 @@ def test_command_writes_rows_for_each_planner(tmp_path, capsys):
     bad = tmp_path / 'bad.pt'
     bad.write_bytes(b'nope')
     assert main(['--checkpoint', str(bad)]) == 1
+
+
+def test_progress_lines_say_episodes_rate_and_eta_and_change_nothing():
+    cfg = SimEnvConfig.with_camera(32, 32, scenarios=('test_straight',))
+    lines: list[str] = []
+    quiet = run_episodes(keep_plan(), cfg, 2, seed=1, n_envs=2)
+    told = run_episodes(keep_plan(), cfg, 2, seed=1, n_envs=2, progress=lines.append, progress_every=0.0)
+    assert [e.as_dict() for e in told] == [e.as_dict() for e in quiet]
+    assert lines and all('policy steps/s' in ln and 'ETA' in ln for ln in lines)
+    assert lines[-1].startswith('2/2 episodes')

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -45,7 +46,8 @@ PlanFn = Callable[[torch.Tensor, SimPolicyEnv], np.ndarray]
 
 def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int = 12345, n_envs: int = 8,
                  context_length: int = 0, action_space: ActionSpace = DEFAULT_ACTION_SPACE,
-                 on_reset: Callable[[int], None] | None = None, split: str = 'eval') -> list[EpisodeResult]:
+                 on_reset: Callable[[int], None] | None = None, split: str = 'eval',
+                 progress: Callable[[str], None] | None = None, progress_every: float = 30.0) -> list[EpisodeResult]:
     """Play ``episodes`` episodes with ``plan`` -> their results, in sub-env order.
 
     The starts come from the evaluation seed space (``split='eval'``, odd episode seeds) unless
@@ -55,6 +57,8 @@ def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int =
     episodes are shared out (i gets ``episodes // n_envs``, the first ``episodes % n_envs`` one
     more), so short and long episodes count alike and two planners see the same starts.
     ``on_reset(i)`` is called when sub-env i starts a new episode (planner state to forget).
+    ``progress``: gets a line (episodes done, policy steps/s, ETA) every ``progress_every`` wall
+    seconds while they run (a short call prints nothing).
     """
     n_envs = max(1, min(n_envs, episodes))
     quota = [episodes // n_envs + (1 if i < episodes % n_envs else 0) for i in range(n_envs)]
@@ -66,14 +70,23 @@ def run_episodes(plan: PlanFn, env_cfg: SimEnvConfig, episodes: int, seed: int =
         if on_reset is not None:
             for i in range(n_envs):
                 on_reset(i)
+        t0 = last = time.monotonic()
+        steps = 0
         while any(len(r) < q for r, q in zip(results, quota)):
             obs, _, _, _, info = env.step(plan(obs, env))
+            steps += n_envs
             for i, ep in enumerate(info['episode']):
                 if ep is not None:
                     if len(results[i]) < quota[i]:
                         results[i].append(ep)
                     if on_reset is not None:
                         on_reset(i)
+            now = time.monotonic()
+            if progress is not None and now - last >= progress_every:
+                last, done = now, sum(len(r) for r in results)
+                eta = f'{(now - t0) / done * (episodes - done) / 60:.1f} min' if done else '?'
+                progress(f'{done}/{episodes} episodes, {steps / (now - t0):.1f} policy steps/s, '
+                         f'{(now - t0) / 60:.1f} min so far, ETA {eta}')
     finally:
         env.close()
     return [ep for r in results for ep in r]

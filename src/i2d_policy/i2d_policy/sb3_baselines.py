@@ -579,10 +579,11 @@ def sb3_plan(model_dir_or_file: str | Path, device: Any = 'cpu') -> tuple[PlanFn
 
 
 def evaluate_policy_fn(plan: PlanFn, context_length: int, image_size: Sequence[int], scenarios: Sequence[str],
-                       episodes: int, seeds: Sequence[int], n_envs: int = 8
+                       episodes: int, seeds: Sequence[int], n_envs: int = 8, log: Callable[[str], None] | None = None
                        ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """Per scenario (and 'all' when several): summarize() over ``episodes`` x len(seeds) eval-split
-    episodes -> (rows by scenario, every episode as a dict with its 'eval_seed')."""
+    episodes -> (rows by scenario, every episode as a dict with its 'eval_seed'). ``log``: a progress
+    line (episodes, rate, ETA) every 30 s of a (scenario, seed) that takes longer."""
     h, w = (int(x) for x in image_size)
     rows: dict[str, dict[str, Any]] = {}
     every: list[dict[str, Any]] = []
@@ -590,8 +591,9 @@ def evaluate_policy_fn(plan: PlanFn, context_length: int, image_size: Sequence[i
     for sc in scenarios:
         res: list[EpisodeResult] = []
         for s in seeds:
+            line = None if log is None else (lambda text, sc=sc, s=s: log(f'eval {sc} seed {s}: {text}'))
             got = run_episodes(plan, SimEnvConfig.with_camera(h, w, scenarios=(sc,)), episodes, int(s),
-                               n_envs, context_length=context_length)
+                               n_envs, context_length=context_length, progress=line)
             res += got
             every += [{**r.as_dict(), 'eval_seed': int(s)} for r in got]
         rows[sc] = summarize(res)
@@ -777,7 +779,8 @@ class _Run:
         t = time.time()
         rows, every = evaluate_policy_fn(policy_plan(self.model.policy, self.cfg.action_space),
                                          self.cfg.context_length, self.cfg.image_size, self.cfg.scenarios,
-                                         self.cfg.eval_episodes, self.cfg.eval_seeds, self.cfg.eval_envs)
+                                         self.cfg.eval_episodes, self.cfg.eval_seeds, self.cfg.eval_envs,
+                                         log=self.log)
         self.eval_s += time.time() - t
         self.n_evals += 1
         for name, s in rows.items():
@@ -1085,7 +1088,7 @@ def _main_evaluate(args: argparse.Namespace) -> int:
     SimEnvConfig(scenarios=scenarios)
     print(f'{cfg.algo.upper()} {cfg.action_space} ({args.model}): {args.episodes} episodes x seeds {args.seeds} '
           f'per scenario, eval split, deterministic')
-    rows, every = evaluate_policy_fn(plan, p, size, scenarios, args.episodes, args.seeds, args.envs)
+    rows, every = evaluate_policy_fn(plan, p, size, scenarios, args.episodes, args.seeds, args.envs, log=print)
     for name, s in rows.items():
         print(format_row(name, s))
     if args.out is not None:

@@ -487,17 +487,19 @@ def init_distributed(device_name: str) -> tuple[Dist, torch.device]:
 
 # ----------------------------------------------------------------------------- evaluation
 def evaluate(actor: DiffusionPolicyActor, env_cfg: SimEnvConfig, episodes: int, seed: int = 12345,
-             n_envs: int = 8, eta: float = 0.0) -> list[EpisodeResult]:
+             n_envs: int = 8, eta: float = 0.0, log: Callable[[str], None] | None = None) -> list[EpisodeResult]:
     """Run the policy (deterministic DDIM, eta = 0) for ``episodes`` episodes -> their EpisodeResults.
 
     The episodes are fixed by ``seed`` (:func:`i2d_policy.evaluate_policy.run_episodes`: the same
-    starts for every policy); the initial noise of the sampler is seeded by ``seed`` too.
+    starts for every policy); the initial noise of the sampler is seeded by ``seed`` too. ``log``:
+    a progress line (episodes done, rate, ETA) every 30 s while it runs.
     """
     was_training = actor.training
     actor.eval()
     try:
         return run_episodes(dpa_plan(actor, eta, seed), env_cfg, episodes, seed, n_envs,
-                            context_length=actor.cfg.encoder.context_length, action_space=actor.action_space)
+                            context_length=actor.cfg.encoder.context_length, action_space=actor.action_space,
+                            progress=None if log is None else (lambda line: log(f'[eval] {line}')))
     finally:
         actor.train(was_training)
 
@@ -585,15 +587,18 @@ def prepare_encoder(actor: DiffusionPolicyActor, cfg: TrainConfig, device: torch
         opt = torch.optim.Adam(params, lr=ec.pretrain_lr)
         gen = torch.Generator().manual_seed(run.seed + 778)
         step_logs: dict[str, float] = {}
+        t_pre = time.perf_counter()
         for step in range(ec.pretrain_steps):
             pick = torch.randperm(len(train_rows), generator=gen)[:min(ec.pretrain_batch, len(train_rows))]
             idx = train_rows[pick]
             batch = {'frames': data[idx].to(device), 'labels': labels[idx].to(device)}
             step_logs = pretrain_step(actor.encoder, batch, opt, head, label_head, ec.state_labels)
             if step % 50 == 0 or step == ec.pretrain_steps - 1:
+                rate = (step + 1) / max(time.perf_counter() - t_pre, 1e-9)
                 log(f'[pretrain] step {step:4d} loss {step_logs["loss"]:.3f} top1 {step_logs["top1"]:.2f} '
                     f'state_std {step_logs["state_std"]:.3f}'
-                    + (f' label_mse {step_logs["label_mse"]:.4f}' if 'label_mse' in step_logs else ''))
+                    + (f' label_mse {step_logs["label_mse"]:.4f}' if 'label_mse' in step_logs else '')
+                    + f' | {rate:.1f} steps/s ETA {_fmt_time((ec.pretrain_steps - step - 1) / rate)}')
         logs.update({f'pretrain_{k}': v for k, v in step_logs.items()})
         probe('after')
     actor.eval()
@@ -896,7 +901,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             freeze(actor.encoder, cfg.encoder.freeze)
         actor.eval()
         if run.eval_episodes > 0 and ddp.main:   # the policy PPO starts from
-            before = summarize(evaluate(actor, cfg.env, run.eval_episodes, run.eval_seed, run.eval_envs))
+            before = summarize(evaluate(actor, cfg.env, run.eval_episodes, run.eval_seed, run.eval_envs, log=log))
             eval_ref.update({f'before_{k}': v for k, v in before.items()})
             log(f'[eval] before training: return {before["return_mean"]:.1f} RC {before["route_completion"]:.1f}% '
                 f'SR {before["success_rate"]:.1f}%')
@@ -1051,7 +1056,7 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                                'wall_time_s': time.perf_counter() - t_start, 'pretrain': pretrain_logs,
                                'stopped_at': stopped_at}
     if run.eval_episodes > 0 and ddp.main and stopped_at is None:
-        after = summarize(evaluate(actor, cfg.env, run.eval_episodes, run.eval_seed, run.eval_envs))
+        after = summarize(evaluate(actor, cfg.env, run.eval_episodes, run.eval_seed, run.eval_envs, log=log))
         eval_ref.update({f'after_{k}': v for k, v in after.items()})
         log(f'[eval] after training: return {after["return_mean"]:.1f} RC {after["route_completion"]:.1f}% '
             f'SR {after["success_rate"]:.1f}%')
