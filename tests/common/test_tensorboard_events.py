@@ -33,3 +33,14 @@ def test_asked_for_without_tensorboard_is_a_clear_error(tmp_path, monkeypatch):
                                          r'does not import .*--no-tensorboard'):
         open_writer(tmp_path, error=ValueError, who='train_x')
     assert open_writer(tmp_path, enabled=False) is None and not (tmp_path / TB_DIR).exists()
+
+
+def test_a_fresh_run_starts_its_events_anew_and_a_resumed_one_adds_to_them(tmp_path):
+    for fresh in (True, False):
+        writer = open_writer(tmp_path, fresh=fresh)
+        add_scalars(writer, {'loss': 1.0}, 1)
+        writer.close()
+    assert len(read_tb(tmp_path / TB_DIR).files) == 2
+    writer = open_writer(tmp_path, fresh=True)
+    writer.close()
+    assert len(read_tb(tmp_path / TB_DIR).files) == 1

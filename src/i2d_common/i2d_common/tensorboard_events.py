@@ -22,11 +22,14 @@ TB_DIR = 'tb'
 
 
 def open_writer(run_dir: str | Path, enabled: bool = True, off_flag: str = '--no-tensorboard',
-                error: type[BaseException] = SystemExit, who: str = ''):
+                error: type[BaseException] = SystemExit, who: str = '', fresh: bool = False):
     """A ``SummaryWriter`` on ``<run_dir>/tb``, or None when ``enabled`` is false.
 
     TensorBoard asked for (the default) but not importable raises ``error`` (the caller's set-up
-    error class) naming the package and ``off_flag``, the caller's way to turn events off."""
+    error class) naming the package and ``off_flag``, the caller's way to turn events off.
+    ``fresh``: a run that starts anew in this folder (its CSV log starts anew too): the event files
+    of an earlier run there are removed first, so that TensorBoard does not mix the two. A resumed
+    run adds a file beside its earlier ones (TensorBoard reads them as one run)."""
     if not enabled:
         return None
     try:
@@ -35,7 +38,11 @@ def open_writer(run_dir: str | Path, enabled: bool = True, off_flag: str = '--no
         prefix = f'{who}: ' if who else ''
         raise error(f'{prefix}TensorBoard events are written by default, but tensorboard does not import '
                     f'({exc}): install it (requirements.txt pins it) or turn the events off with {off_flag}') from exc
-    return SummaryWriter(str(Path(run_dir) / TB_DIR))
+    folder = Path(run_dir) / TB_DIR
+    if fresh:
+        for old in folder.glob('events.out.tfevents.*'):
+            old.unlink(missing_ok=True)
+    return SummaryWriter(str(folder))
 
 
 def add_scalars(writer, values: Mapping[str, Any], step: int, prefix: str = '', skip: Iterable[str] = ()) -> None:

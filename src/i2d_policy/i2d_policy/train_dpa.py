@@ -876,7 +876,8 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             raise ValueError(f'the training env gives observations {tuple(env.obs_shape)}, the actor takes {want}')
         if cfg.ppo.aux_label_coef > 0 and not hasattr(env, 'driving_state'):
             raise ValueError('ppo.aux_label_coef > 0 needs an env with driving_state() (the simulator\'s labels)')
-    writer = open_writer(out_dir, run.tensorboard, '--run.tensorboard false', who='train_dpa') if ddp.main else None
+    writer = (open_writer(out_dir, run.tensorboard, '--run.tensorboard false', who='train_dpa', fresh=payload is None)
+              if ddp.main else None)
     generators = {'rollout': torch.Generator(device=device).manual_seed(run.seed * 7919 + ddp.rank),
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
     eval_ref: dict[str, float] = {}

@@ -439,7 +439,8 @@ def _train(args: Args, stop_request) -> int:
     out = Path(args.out)
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
-    tb = open_writer(out, args.tensorboard, '--no-tensorboard', who='train_world_model') if is_main else None
+    tb = (open_writer(out, args.tensorboard, '--no-tensorboard', who='train_world_model', fresh=not args.resume)
+          if is_main else None)
 
     def say(msg: str) -> None:
         if is_main:
