@@ -157,12 +157,15 @@ def protobuf_class(channel: dict):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel['schemaName']))
 
 
-async def watch(port: int, seconds: float, need: set[str]) -> tuple[dict, list, dict[str, list]]:
-    """Connect, read serverInfo and advertise, subscribe to every channel, collect messages per topic
-    until each topic of ``need`` has sent one (or ``seconds`` pass)."""
+async def watch(port: int, seconds: float, need: set[str], only: set[str] | None = None,
+                probe=None, done=None) -> tuple[dict, list, dict[str, list]]:
+    """Connect, read serverInfo and advertise, subscribe to every channel (or those in ``only``),
+    collect messages per topic until each topic of ``need`` has sent one and ``done(got, channels)``
+    holds (or ``seconds`` pass); then call ``probe()``, still connected."""
     from websockets.asyncio.client import connect
 
-    async with connect(f'ws://127.0.0.1:{port}', subprotocols=list(SUBPROTOCOLS), max_size=None) as ws:
+    async with connect(f'ws://127.0.0.1:{port}', subprotocols=list(SUBPROTOCOLS), max_size=None,
+                       close_timeout=1.0) as ws:   # the server may leave the closing handshake unanswered
         assert ws.subprotocol in SUBPROTOCOLS
         info = json.loads(await asyncio.wait_for(ws.recv(), 5))
         assert info['op'] == 'serverInfo', info
@@ -171,12 +174,14 @@ async def watch(port: int, seconds: float, need: set[str]) -> tuple[dict, list, 
             msg = json.loads(await asyncio.wait_for(ws.recv(), 5))
             if msg['op'] == 'advertise':
                 channels = msg['channels']
-        by_sub = {i + 1: ch for i, ch in enumerate(channels)}
+        by_sub = {i + 1: ch for i, ch in enumerate(c for c in channels if only is None or c['topic'] in only)}
         await ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
             {'id': sid, 'channelId': ch['id']} for sid, ch in by_sub.items()]}))
         got: dict[str, list] = {}
         deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline and not need <= set(got):
+        while time.monotonic() < deadline:
+            if need <= set(got) and (done is None or done(got, channels)):
+                break
             try:
                 frame = await asyncio.wait_for(ws.recv(), max(0.05, deadline - time.monotonic()))
             except asyncio.TimeoutError:
@@ -187,6 +192,8 @@ async def watch(port: int, seconds: float, need: set[str]) -> tuple[dict, list, 
             sid, log_time = struct.unpack_from('<IQ', frame, 1)
             assert sid in by_sub and log_time > 0
             got.setdefault(by_sub[sid]['topic'], []).append(frame[13:])
+        if probe is not None:
+            probe()
         return info, channels, got
 
 
@@ -194,7 +201,18 @@ def test_a_foxglove_client_lists_subscribes_and_receives_the_graph(view):
     from i2d_bringup import foxglove_view as fv
 
     need = {fv.CAMERA, fv.SCENE, fv.TF, fv.ODOM, fv.STATUS, fv.PLAN, fv.CMD}
-    info, channels, got = asyncio.run(watch(view.port, 20.0, need))
+    seen: dict[str, object] = {'ids': set(), 'n': 0}
+
+    def scene_complete(got, channels):   # every entity, the plan's included (a plan every 0.5 s)
+        scenes = got.get(fv.SCENE, [])
+        if 'cls' not in seen:
+            seen['cls'] = protobuf_class(next(c for c in channels if c['topic'] == fv.SCENE))
+        for p in scenes[seen['n']:]:
+            seen['ids'] |= {e.id for e in seen['cls'].FromString(p).entities}
+        seen['n'] = len(scenes)
+        return {'road', 'ego', 'traffic', 'plan', 'path'} <= seen['ids']
+
+    info, channels, got = asyncio.run(watch(view.port, 30.0, need, done=scene_complete))
     assert info['name'] == 'imagine-to-drive'
     by_topic = {c['topic']: c for c in channels}
     assert set(fv.TOPICS) <= set(by_topic)
@@ -232,7 +250,17 @@ def test_heavy_topics_are_read_only_while_watched(view):
 
     time.sleep(0.6)   # a few watch periods with no client
     assert view._lazy_subs == {} and view.sent[fv.CAMERA] == 0
-    asyncio.run(watch(view.port, 10.0, {fv.CAMERA}))
+    lazy_while_plotting = []
+
+    def plotting():   # a client on the small channels only, for a few watch periods
+        time.sleep(0.6)
+        lazy_while_plotting.append(sorted(view._lazy_subs))
+    asyncio.run(watch(view.port, 10.0, {fv.STATUS, fv.ODOM}, only={fv.STATUS, fv.ODOM}, probe=plotting))
+    assert lazy_while_plotting == [['odom', 'sim/status']] and view.sent[fv.CAMERA] == 0
+    lazy_while_watching = []
+    asyncio.run(watch(view.port, 10.0, {fv.CAMERA}, only={fv.CAMERA},
+                      probe=lambda: lazy_while_watching.append(sorted(view._lazy_subs))))
+    assert lazy_while_watching == [['camera/camera_info', 'camera/image_raw', 'odom', 'plan', 'sim/status']]
     assert view.sent[fv.CAMERA] > 0
     deadline = time.monotonic() + 3.0   # the client left: the camera is no longer read
     while view._lazy_subs and time.monotonic() < deadline:

@@ -13,11 +13,11 @@ It must not slow the graph it watches:
 - It waits on nothing: the bridge does not count it (it is no lockstep reader), and it reads
   best-effort with a depth of 1 or 10, so a slow view drops messages instead of holding back a
   publisher.
-- It reads the heavy topics only while a Foxglove client watches a channel that needs them:
-  ``camera/image_raw`` and ``camera/camera_info`` while ``/camera/plan`` or ``/world_model/imagined``
-  is subscribed, ``sim/traffic`` while ``/scene`` is (the bridge builds no message nobody reads).
-  Small messages (``sim/status``, ``odom``, ``plan``, ``cmd``) are always read and sent only to
-  subscribed channels.
+- It reads a topic only while a Foxglove client watches a channel that needs it: with the app
+  closed it reads nothing; ``camera/image_raw`` and ``camera/camera_info`` only while
+  ``/camera/plan`` or ``/world_model/imagined`` is subscribed, ``sim/traffic`` while ``/scene`` is
+  (the bridge builds no message nobody reads, so it renders no frame for a closed view). The path
+  driven is therefore the one since the scene was first watched in this episode.
 - Pictures are rate-limited (``image_rate``, ``scene_rate``: at most so many per second of wall
   time); the imagined futures are asked for at most every ``imagine_period`` s, one request at a
   time, and only while ``/world_model/imagined`` is subscribed and the service is up.
@@ -77,6 +77,8 @@ FRAME_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=Histor
                        durability=DurabilityPolicy.VOLATILE)
 WATCH_PERIOD = 0.25
 """s between checks of what the clients watch (subscriptions follow it, imagine requests start)."""
+IMAGINE_TIMEOUT = 30.0
+"""s an imagine request may take before the view stops waiting for it."""
 KEEP_POSES = 256
 """odom poses kept by stamp (the plan and the traffic are drawn from the pose of their own tick)."""
 
@@ -149,30 +151,26 @@ class FoxgloveViewNode(Node):
         self._cam_cache: tuple[tuple, Any] | None = None
         self._next_image = self._next_scene = 0.0
 
-        self.create_subscription(StepStatus, 'sim/status', self._guard('sim/status', self._on_status), SMALL_QOS)
-        self.create_subscription(Odometry, 'odom', self._guard('odom', self._on_odom), SMALL_QOS)
-        self.create_subscription(PathMsg, 'plan', self._guard('plan', self._on_plan), SMALL_QOS)
-        self.create_subscription(TwistStamped, 'cmd', self._guard('cmd', self._on_cmd), SMALL_QOS)
-        # read only while watched (_watch): name -> (type, callback, qos, channels that need it)
+        # Every topic is read only while a client watches a channel that needs it (_watch):
+        # topic -> (type, callback, qos, the channels that need it). With no client the view reads nothing.
+        C, S, I = fv.CAMERA, fv.SCENE, fv.IMAGINED
         self._lazy = {
-            'camera/image_raw': (Image, self._guard('camera/image_raw', self._on_image), FRAME_QOS,
-                                 (fv.CAMERA, fv.IMAGINED)),
-            'camera/camera_info': (CameraInfo, self._guard('camera/camera_info', self._on_info), FRAME_QOS,
-                                   (fv.CAMERA,)),
-            'sim/traffic': (PoseArray, self._guard('sim/traffic', self._on_traffic), SMALL_QOS, (fv.SCENE,)),
+            'sim/status': (StepStatus, self._guard('sim/status', self._on_status), SMALL_QOS, (fv.STATUS, S, C, I)),
+            'odom': (Odometry, self._guard('odom', self._on_odom), SMALL_QOS, (S, fv.TF, fv.ODOM, C)),
+            'plan': (PathMsg, self._guard('plan', self._on_plan), SMALL_QOS, (fv.PLAN, S, C, I)),
+            'cmd': (TwistStamped, self._guard('cmd', self._on_cmd), SMALL_QOS, (fv.CMD,)),
+            'camera/image_raw': (Image, self._guard('camera/image_raw', self._on_image), FRAME_QOS, (C, I)),
+            'camera/camera_info': (CameraInfo, self._guard('camera/camera_info', self._on_info), FRAME_QOS, (C,)),
+            'sim/traffic': (PoseArray, self._guard('sim/traffic', self._on_traffic), SMALL_QOS, (S,)),
         }
         self._lazy_subs: dict[str, Any] = {}
 
         # imagined futures
         self.steps = imagined.StepFrames(int(p['imagine_context_frames']))
-        self.imagine_client = None
-        self._imagine_in_flight = False
+        self.imagine_client = None      # made once /world_model/imagined is first watched
+        self._imagine_in_flight: tuple[float, Any] | None = None   # (wall start, future)
         self._next_imagine = 0.0
         self._imagined_stamp = -1
-        if self.imagine_period > 0:
-            from i2d_interfaces.srv import ImagineFutures
-            self._imagine_type = ImagineFutures
-            self.imagine_client = self.create_client(ImagineFutures, IMAGINE_SERVICE)
         self.create_timer(WATCH_PERIOD, self._guard('watch', self._watch))
         self.get_logger().info(f'foxglove_view ready: ws://{HOST}:{self.port} (Foxglove app: open connection, '
                                f'Foxglove WebSocket; layout docs/foxglove/i2d_layout.json)')
@@ -243,11 +241,11 @@ class FoxgloveViewNode(Node):
             self.scenario = msg.scenario
             self.road = None
             self._road_wanted = True
-        if msg.episode != self.episode or msg.step == 0:
-            if msg.episode != self.episode or self.path.points().shape[0] > 1:
-                self.path.reset()
-                self.steps.reset()
+        if msg.episode != self.episode:   # a new episode: its own path, plan, traffic and frames
             self.episode = msg.episode
+            self.path.reset()
+            self.steps.reset()
+            self.plan = self.traffic = None
         self.steps.on_status(stamp, msg.step, msg.plan_due, msg.terminated or msg.truncated)
         if self.watched(fv.STATUS):
             self._log(fv.STATUS, fv.message_dict(msg, self._status_fields, stamp))
@@ -313,7 +311,7 @@ class FoxgloveViewNode(Node):
 
     def _on_image(self, msg: Image) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
-        need_imagine = self.imagine_client is not None and self.watched(fv.IMAGINED)
+        need_imagine = self.imagine_period > 0 and self.watched(fv.IMAGINED)
         now = time.monotonic()
         need_picture = self.watched(fv.CAMERA) and now >= self._next_image
         if not (need_imagine or need_picture):
@@ -344,9 +342,21 @@ class FoxgloveViewNode(Node):
 
     # ------------------------------------------------------------------------------ imagination
     def _maybe_imagine(self) -> None:
-        if (self.imagine_client is None or self._imagine_in_flight or self.imagine_period <= 0
-                or time.monotonic() < self._next_imagine or not self.watched(fv.IMAGINED)
-                or not self.imagine_client.service_is_ready()):
+        if self.imagine_period <= 0 or not self.watched(fv.IMAGINED):
+            return
+        now = time.monotonic()
+        if self.imagine_client is None:
+            from i2d_interfaces.srv import ImagineFutures
+            self._imagine_type = ImagineFutures
+            self.imagine_client = self.create_client(ImagineFutures, IMAGINE_SERVICE)
+        if self._imagine_in_flight is not None:
+            t0, fut = self._imagine_in_flight
+            if now - t0 < IMAGINE_TIMEOUT:
+                return
+            self.imagine_client.remove_pending_request(fut)   # the world model went away: ask again later
+            self._imagine_in_flight = None
+            raise BadMessage(f'{IMAGINE_SERVICE} did not answer within {IMAGINE_TIMEOUT:.0f} s')
+        if now < self._next_imagine or not self.imagine_client.service_is_ready():
             return
         steps = [s for s in self.steps.steps() if s.frame is not None]
         if len(steps) < self.steps.keep or steps[-1].plan is None or steps[-1].stamp == self._imagined_stamp:
@@ -354,14 +364,15 @@ class FoxgloveViewNode(Node):
         cur = steps[-1]
         ctx = [numpy_to_image(imagined.resize(f, self.imagine_size), 'rgb8', hdr) for hdr, f in (s.frame for s in steps)]
         req = self._imagine_type.Request(context=ctx, trajectory=cur.plan, seed=self.imagine_seed)
-        self._imagine_in_flight = True
         self._imagined_stamp = cur.stamp
-        t0 = time.monotonic()
         fut = self.imagine_client.call_async(req)
-        fut.add_done_callback(self._guard(IMAGINE_SERVICE, lambda f: self._on_imagined(f, cur, t0)))
+        self._imagine_in_flight = (now, fut)
+        fut.add_done_callback(self._guard(IMAGINE_SERVICE, lambda f: self._on_imagined(f, cur, now)))
 
     def _on_imagined(self, fut, cur, t0: float) -> None:
-        self._imagine_in_flight = False
+        if self._imagine_in_flight is None or self._imagine_in_flight[1] is not fut:
+            return   # given up on (IMAGINE_TIMEOUT)
+        self._imagine_in_flight = None
         self._next_imagine = time.monotonic() + self.imagine_period
         resp = fut.result()
         if not resp.success:
