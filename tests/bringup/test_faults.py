@@ -65,7 +65,11 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers(tmp_path):
     from test_graph import read_bag
 
     proc, lines = start_drive(tmp_path, '--mode', 'lockstep')
-    time.sleep(4.0)   # drive a few policy steps
+    mcap = tmp_path / 'bag.partial' / 'bag' / 'bag.mcap'
+    deadline = time.monotonic() + 60.0   # ticks recorded (a first flush) under any load, then more
+    while time.monotonic() < deadline and (not mcap.is_file() or mcap.stat().st_size < 8000):
+        time.sleep(0.2)
+    time.sleep(2.0)
     bridge = _child_pid(proc.pid, 'sim_bridge')
     recorder = _child_pid(proc.pid, 'bag_recorder')
     os.kill(bridge, signal.SIGSTOP)
@@ -85,7 +89,6 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers(tmp_path):
     assert not left, f'processes left running: {left}'
     # what the kill left: no bag, its unfinished .partial (no metadata.yaml, no mcap summary)
     partial = tmp_path / 'bag.partial'
-    mcap = partial / 'bag' / 'bag.mcap'
     assert not (tmp_path / 'bag').exists() and mcap.is_file()
     assert not (partial / 'bag' / 'metadata.yaml').exists()
     before = hashlib.sha256(mcap.read_bytes()).hexdigest()
