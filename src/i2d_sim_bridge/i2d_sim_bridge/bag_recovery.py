@@ -32,8 +32,8 @@ from .bag_writer import PARTIAL_SUFFIX, BagWriter, partial_path
 RECOVERED_SUFFIX = '.recovered'
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 
-__all__ = ['MCAP_MAGIC', 'NotMcapError', 'RECOVERED_SUFFIX', 'RecoveryReport', 'default_output',
-           'find_mcap', 'format_report', 'recover_bag']
+__all__ = ['MCAP_MAGIC', 'NotMcapError', 'RECOVERED_SUFFIX', 'RecoveryReport', 'TopicRecovered',
+           'default_output', 'find_mcap', 'format_report', 'recover_bag']
 
 
 class NotMcapError(ValueError):
