@@ -344,3 +344,13 @@ def test_imagined_futures_of_the_current_plan_as_a_strip(ros_context):
     assert (img.height, img.width) == (2 * SIZE, 2 * (4 * SIZE + 6 + 2 + 2))   # the current frame + 3, scale 2
     rewards = json.loads(got[fv.IMAGINED_REWARDS][-1])
     assert rewards['rewards'] == [1.0, 0.5, 0.25] and rewards['sum'] == 1.75
+
+
+def test_drive_view_starts_the_installed_node_beside_the_graph():
+    from i2d_bringup.drive import parse_args, stack_specs
+    from i2d_bringup.processes import executable_path
+
+    specs = {s.name: s for s in stack_specs(parse_args(['--planner', 'rule', '--view', '--view-port', '8799']))}
+    assert dict(specs['foxglove_view'].parameters) == {'port': 8799, 'imagine_period': 0.0}   # no world model
+    assert executable_path('i2d_bringup', 'foxglove_view').exists()
+    assert 'foxglove_view' not in {s.name for s in stack_specs(parse_args(['--planner', 'rule']))}
