@@ -240,6 +240,43 @@ def test_auxiliary_label_loss_run_logs_it_and_resumes_exactly(tmp_path, capsys):
     assert 'aux_label_coef' in capsys.readouterr().err
 
 
+def test_init_actor_keeps_or_fits_the_auxiliary_label_head(tmp_path, capsys):
+    """--run.init_actor with the label loss: a run's checkpoint.pt brings its head; an actor file
+    (no head) gets one fitted to its states on the first rollout, so its first label MSE is the
+    fit's, not a random head's."""
+    small = ['--preset', 'e2e', '--run.rollout_steps', '4', '--run.n_envs', '2', '--run.actor_every_steps', '8',
+             '--actor.encoder.image_size', '32', '32', '--env.sim.camera.width', '32',
+             '--env.sim.camera.height', '32', '--env.scenarios', 'test_traffic', '--ppo.n_epochs', '1',
+             '--actor.diffusion.n_steps', '3', '--actor.encoder.conv.channels', '8', '16', '16',
+             '--actor.encoder.conv.features', '32', '--ppo.aux_label_coef', '1.0']
+    trained = tmp_path / 'trained'
+    main([*small, '--run.out_dir', str(trained), '--run.iterations', '2'])
+    capsys.readouterr()
+    main([*small, '--run.out_dir', str(tmp_path / 'from_run'), '--run.iterations', '1',
+          '--run.init_actor', str(trained / CKPT_NAME)])
+    assert '[init] auxiliary label head from' in capsys.readouterr().out
+    main([*small, '--run.out_dir', str(tmp_path / 'fresh'), '--run.iterations', '1'])
+    main([*small, '--run.out_dir', str(tmp_path / 'from_actor'), '--run.iterations', '1',
+          '--run.init_actor', str(trained / 'actors' / 'actor_0000008.pt')])
+    out = capsys.readouterr().out
+    assert '[init] auxiliary label head fitted' in out, out
+    fitted = float(out.split('[init] auxiliary label head fitted')[1].split('MSE')[1].split()[0])
+    random_head = float(rows(tmp_path / 'fresh')[0]['aux_label_mse'])
+    assert fitted < 0.5 * random_head, (fitted, random_head)
+
+
+def test_label_head_fit_recovers_a_linear_map():
+    from i2d_policy.encoder_pretraining import StateLabelHead
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(200, 6, generator=g)
+    w, b = torch.randn(6, 3, generator=g), torch.randn(3, generator=g)
+    head = StateLabelHead(6, 3)
+    mse = head.fit_(states, states @ w + b, ridge=1e-6)
+    assert mse < 1e-6 and torch.allclose(head.linear.weight, w.T, atol=1e-3)
+    with pytest.raises(ValueError, match='labels'):
+        head.fit_(states, torch.zeros(200, 2))
+
+
 def test_train_in_a_given_env_is_the_same_loop(tmp_path):
     """train(make_env=...): PPO in any PolicyEnv (the imagination's, in Algorithm 1). Handing it
     the simulator env it would build itself gives the same run; a wrong frame size is refused."""

@@ -42,6 +42,7 @@ train mode (BatchNorm statistics and dropout stay fixed); :func:`unfreeze` undoe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import nn
@@ -123,6 +124,26 @@ class StateLabelHead(nn.Module):
             raise ValueError(f'labels must be ({state.shape[0]}, {self.linear.out_features}), '
                              f'got {tuple(labels.shape)}')
         return F.mse_loss(self.linear(state), labels.to(state.dtype))
+
+    @torch.no_grad()
+    def fit_(self, states: torch.Tensor, labels: torch.Tensor, ridge: float = 1e-3,
+             reduce: Callable[[torch.Tensor], torch.Tensor] | None = None) -> float:
+        """Set the head to the ridge least-squares fit of ``labels`` on ``states`` (and a bias);
+        returns the MSE after the fit. ``reduce`` sums the normal equations over data-parallel ranks
+        (every rank then sets the same weights). For a trained encoder whose head was not kept: a
+        random head's large MSE would otherwise drive the encoder's first updates."""
+        if states.ndim != 2 or labels.shape != (states.shape[0], self.linear.out_features):
+            raise ValueError(f'states (N, {self.linear.in_features}) and labels (N, {self.linear.out_features}) '
+                             f'expected, got {tuple(states.shape)} and {tuple(labels.shape)}')
+        x = torch.cat([states.double(), torch.ones(len(states), 1, dtype=torch.float64, device=states.device)], 1)
+        y = labels.double()
+        xtx, xty = x.T @ x, x.T @ y
+        if reduce is not None:
+            xtx, xty = reduce(xtx), reduce(xty)
+        w = torch.linalg.solve(xtx + ridge * torch.eye(len(xtx), dtype=torch.float64, device=x.device), xty)
+        self.linear.weight.copy_(w[:-1].T.to(self.linear.weight.dtype))
+        self.linear.bias.copy_(w[-1].to(self.linear.bias.dtype))
+        return float(self.loss(states.to(self.linear.weight.dtype), labels))
 
 
 def linear_probe_r2(states: torch.Tensor, labels: torch.Tensor, train_fraction: float = 0.75,

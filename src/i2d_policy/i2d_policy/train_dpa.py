@@ -30,7 +30,9 @@ Checkpoints (``checkpoint.pt`` in the run folder, written atomically by
 iteration, every rank's RNG states (as tensors) and environment state (episode schedule position
 and the plans executed in the current episodes, replayed on resume), and the training config. All
 plain data: ``torch.load(weights_only=True)`` reads it. ``--resume`` continues exactly: the resumed
-run produces the same parameters and log rows as one that was never interrupted.
+run produces the same parameters and log rows as one that was never interrupted, also after a
+SIGKILL (the CSV rows and TensorBoard events of iterations after the checkpoint are dropped and
+written again, temporary files of interrupted writes removed: tests/common/test_sigkill_resume.py).
 
 Data parallel: under ``torchrun`` (RANK / WORLD_SIZE set) each rank joins the process group (gloo
 on CPU, nccl on GPU), starts from rank 0's parameters, collects its own rollouts (its own episode
@@ -69,7 +71,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from i2d_common.atomic import atomic_write
+from i2d_common.atomic import atomic_write, remove_stale_temps
 from i2d_common.graceful_stop import GracefulStop, entry_point
 from i2d_common.tensorboard_events import add_image, add_scalars, open_writer
 from i2d_sim_bridge.metrics import EpisodeResult, summarize
@@ -845,6 +847,8 @@ def train(cfg: TrainConfig, stop_request: Any = None,
     out_dir = Path(run.out_dir)
     if ddp.main:
         out_dir.mkdir(parents=True, exist_ok=True)
+        for folder in (out_dir, out_dir / 'actors'):   # what a killed run's writes left (SIGKILL)
+            remove_stale_temps(folder)
 
     # ---- the actor, its optimizers, the env and the random generators
     torch.manual_seed(run.seed)
@@ -876,7 +880,9 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             raise ValueError(f'the training env gives observations {tuple(env.obs_shape)}, the actor takes {want}')
         if cfg.ppo.aux_label_coef > 0 and not hasattr(env, 'driving_state'):
             raise ValueError('ppo.aux_label_coef > 0 needs an env with driving_state() (the simulator\'s labels)')
-    writer = (open_writer(out_dir, run.tensorboard, '--run.tensorboard false', who='train_dpa', fresh=payload is None)
+    # resumed: TensorBoard drops what a killed run logged after its checkpoint (logged again below)
+    writer = (open_writer(out_dir, run.tensorboard, '--run.tensorboard false', who='train_dpa', fresh=payload is None,
+                          purge_step=None if payload is None else int(payload['extra']['env_steps']) + 1)
               if ddp.main else None)
     generators = {'rollout': torch.Generator(device=device).manual_seed(run.seed * 7919 + ddp.rank),
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
@@ -917,6 +923,14 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             if 'label_head' not in payload['extra']:
                 raise SystemExit(f'cannot resume {resume_path}: it holds no auxiliary label head')
             label_head.load_state_dict(payload['extra']['label_head'])
+    fit_label_head = False   # a trained actor's features without their head: fit it on the first rollout
+    if label_head is not None and payload is None and run.init_actor:
+        init_extra = DiffusionPolicyActor.read_checkpoint(run.init_actor).get('extra') or {}
+        if isinstance(init_extra, dict) and 'label_head' in init_extra:   # a run's checkpoint.pt keeps it
+            label_head.load_state_dict(init_extra['label_head'])
+            log(f'[init] auxiliary label head from {run.init_actor}')
+        else:
+            fit_label_head = True
     optimizers = make_optimizers(actor, cfg.ppo, label_head)
     start, env_steps = 0, 0
     if payload is None:
@@ -983,6 +997,12 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                                                       labels=label_head is not None,
                                                       watch=watch if image_due else None)
         t_rollout = time.perf_counter() - t0
+        if fit_label_head:
+            mse = label_head.fit_(batch.states.reshape(-1, batch.states.shape[-1]).to(device),
+                                  batch.labels.reshape(-1, batch.labels.shape[-1]).to(device),
+                                  reduce=ddp.all_reduce_sum if ddp.enabled else None)
+            log(f'[init] auxiliary label head fitted to the actor\'s states of the first rollout: MSE {mse:.4f}')
+            fit_label_head = False
         step_reward_sum = float(batch.rewards.sum())
         batch.rewards = batch.rewards * run.reward_scale
 
