@@ -35,3 +35,16 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     import torch
 
     return atomic_write(path, lambda f: torch.save(obj, f))
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files that writers killed part-way (SIGKILL, power loss) left in
+    ``folder`` -> the files removed. Call it where one process owns the folder and nothing of its
+    own is being written yet (a trainer starting or resuming in its run folder)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stale = [p for p in folder.glob('.*.tmp') if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale

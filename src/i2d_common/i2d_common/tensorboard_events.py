@@ -22,14 +22,18 @@ TB_DIR = 'tb'
 
 
 def open_writer(run_dir: str | Path, enabled: bool = True, off_flag: str = '--no-tensorboard',
-                error: type[BaseException] = SystemExit, who: str = '', fresh: bool = False):
+                error: type[BaseException] = SystemExit, who: str = '', fresh: bool = False,
+                purge_step: int | None = None):
     """A ``SummaryWriter`` on ``<run_dir>/tb``, or None when ``enabled`` is false.
 
     TensorBoard asked for (the default) but not importable raises ``error`` (the caller's set-up
     error class) naming the package and ``off_flag``, the caller's way to turn events off.
     ``fresh``: a run that starts anew in this folder (its CSV log starts anew too): the event files
     of an earlier run there are removed first, so that TensorBoard does not mix the two. A resumed
-    run adds a file beside its earlier ones (TensorBoard reads them as one run)."""
+    run adds a file beside its earlier ones (TensorBoard reads them as one run).
+    ``purge_step``: a resumed run's first step after its checkpoint: the new file starts with a
+    SessionLog.START at that step, so TensorBoard drops the events of the earlier files at or after
+    it (those a killed run wrote after its last checkpoint, written again by the resumed run)."""
     if not enabled:
         return None
     try:
@@ -42,7 +46,22 @@ def open_writer(run_dir: str | Path, enabled: bool = True, off_flag: str = '--no
     if fresh:
         for old in folder.glob('events.out.tfevents.*'):
             old.unlink(missing_ok=True)
-    return SummaryWriter(str(folder))
+    writer = SummaryWriter(str(folder))
+    if purge_step is not None:
+        purge_from(writer, purge_step)
+    return writer
+
+
+def purge_from(writer, step: int) -> None:
+    """Make TensorBoard drop the events of the folder's earlier files at ``step`` and after (a
+    SessionLog.START at ``step``, as ``SummaryWriter(purge_step=...)`` writes): a resumed run calls it
+    with its first step after the checkpoint, before it logs anything."""
+    if writer is None:
+        return
+    from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+
+    writer._get_file_writer().add_event(Event(step=int(step), session_log=SessionLog(status=SessionLog.START)))
+    writer.flush()
 
 
 def add_scalars(writer, values: Mapping[str, Any], step: int, prefix: str = '', skip: Iterable[str] = ()) -> None:

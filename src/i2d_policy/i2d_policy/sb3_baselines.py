@@ -49,7 +49,11 @@ exactly: the DQN replay buffer (it starts empty; ``learning_starts`` is counted 
 resume point so it refills before updates start), torch / numpy / Python RNG states and the
 action-space sampler (exploration noise differs from an uninterrupted run), SB3's 100-episode
 statistics window; a PPO rollout cut by a stop or a crash is collected again after the resume,
-with other random actions.
+with other random actions. After a crash (SIGKILL), the resume drops what was logged after the
+checkpoint was written (rows of ``train_log.csv`` and ``curve.csv``, lines of
+``eval_episodes.jsonl``, TensorBoard events; the checkpoint records the counts) and temporary files
+of interrupted writes, so each log budget and each evaluation appears once
+(tests/common/test_sigkill_resume.py).
 """
 from __future__ import annotations
 
@@ -75,7 +79,7 @@ from stable_baselines3.common.logger import CSVOutputFormat, KVWriter, Logger, T
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from stable_baselines3.common.vec_env import VecEnv
 
-from i2d_common.atomic import atomic_torch_save, atomic_write
+from i2d_common.atomic import atomic_torch_save, atomic_write, remove_stale_temps
 from i2d_common.device import resolve_device
 from i2d_common.graceful_stop import GracefulStop, entry_point
 from i2d_common.tensorboard_events import add_scalars, open_writer
@@ -653,6 +657,30 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _count_lines(path: Path) -> int:
+    if not path.exists():
+        return 0
+    with open(path, 'rb') as f:
+        return sum(1 for line in f if line.endswith(b'\n'))
+
+
+def truncate_to_checkpoint(out: Path, data: dict[str, Any]) -> None:
+    """A resumed run's logs as they were when its checkpoint was written: the rows of
+    ``train_log.csv`` and ``curve.csv`` and the lines of ``eval_episodes.jsonl`` that a killed run
+    (SIGKILL, power loss) wrote after it go, since the resumed run writes them again. Checkpoints
+    from before these counts were recorded leave the files as they are."""
+    if 'log_rows' in data and (out / 'train_log.csv').exists():
+        rows = _read_csv(out / 'train_log.csv')[:int(data['log_rows'])]
+        atomic_write(out / 'train_log.csv', lambda f: f.write(_csv_text(rows, LOG_FIELDS)))
+    if 'curve_rows' in data and (out / 'curve.csv').exists():
+        rows = _read_csv(out / 'curve.csv')[:int(data['curve_rows'])]
+        atomic_write(out / 'curve.csv', lambda f: f.write(_csv_text(rows, CURVE_FIELDS)))
+    if 'eval_episode_lines' in data and (out / 'eval_episodes.jsonl').exists():
+        with open(out / 'eval_episodes.jsonl', 'rb') as f:
+            lines = [line for line in f if line.endswith(b'\n')][:int(data['eval_episode_lines'])]
+        atomic_write(out / 'eval_episodes.jsonl', lambda f: f.write(b''.join(lines)))
+
+
 def _csv_text(rows: list[dict[str, Any]], fields: list[str]) -> bytes:
     buf = io.StringIO()
     wr = csv.DictWriter(buf, fieldnames=fields, extrasaction='ignore')
@@ -718,6 +746,9 @@ class _Run:
         self.capture = _CaptureFormat()
         self.curve = _read_csv(out / 'curve.csv')
         self.evaluated_at = {int(r['online_steps']) for r in self.curve}
+        self.log_rows = len(_read_csv(out / 'train_log.csv'))
+        self.eval_lines = _count_lines(out / 'eval_episodes.jsonl')
+        """Rows of train_log.csv and lines of eval_episodes.jsonl so far (recorded in each checkpoint)."""
         self.last_log_t, self.last_log_steps = time.time(), self.steps0
         self.rollout_start: dict[str, Any] | None = None
         """PPO: the position at the start of the rollout in progress (see :meth:`checkpoint`)."""
@@ -767,6 +798,7 @@ class _Run:
             if new:
                 wr.writeheader()
             wr.writerow(row)
+        self.log_rows += 1
         add_scalars(self.tb, row, n, prefix='progress/', skip=('online_steps',))
         while self.next_log <= n:
             self.next_log += self.cfg.log_every
@@ -798,6 +830,7 @@ class _Run:
         with open(self.out / 'eval_episodes.jsonl', 'a') as f:
             for e in every:
                 f.write(json.dumps({'online_steps': n, **e}) + '\n')
+        self.eval_lines += len(every)
         c = self.cfg
         plot_curve(self.curve, self.out / 'curve.png',
                    f'{c.algo.upper()} {c.action_space}, {", ".join(c.scenarios)}, seed {c.seed}: deterministic eval, '
@@ -820,7 +853,9 @@ class _Run:
         pos = self.rollout_start if at_rollout_start else None
         save_checkpoint(self.out / 'checkpoint.pt', self.cfg, self.model, self.env,
                         {'next_eval': int(self.next_eval), 'next_log': int(self.next_log),
-                         'wall_s': float(self.wall())}, position=pos)
+                         'wall_s': float(self.wall()), 'written_at': int(self.model.num_timesteps),
+                         'log_rows': self.log_rows, 'curve_rows': len(self.curve),
+                         'eval_episode_lines': self.eval_lines}, position=pos)
         self.last_ckpt = time.time()
         return int(pos['num_timesteps']) if pos else int(self.model.num_timesteps)
 
@@ -890,7 +925,12 @@ def train(cfg: BaselineConfig, out: str | Path, resume: bool = False, log: Calla
     text = json.dumps({**cfg.to_dict(), 'sb3_version': _sb3_version(), 'torch_version': torch.__version__}, indent=1)
     atomic_write(out / 'config.json', lambda f: f.write(text.encode()))
 
-    tb = open_writer(out, cfg.tensorboard, '--no-tensorboard', error=SetupError)
+    remove_stale_temps(out)   # what a killed run's writes left (SIGKILL)
+    if data is not None:
+        truncate_to_checkpoint(out, data)
+    # resumed: TensorBoard drops what a killed run logged after the checkpoint was written
+    tb = open_writer(out, cfg.tensorboard, '--no-tensorboard', error=SetupError,
+                     purge_step=int(data['written_at']) + 1 if data is not None and 'written_at' in data else None)
     env = make_training_env(cfg)
     assert env.split == 'train'
     try:

@@ -13,6 +13,8 @@ with an episode's last step (`--episode-ends`) and those that start at an episod
 
 Writes into --out (rank 0 only):
     log.csv             one row per --log-every steps: step, epoch, time, lr, clips/s and every loss term
+                        (--resume drops the rows after the checkpoint's step, e.g. a SIGKILLed run's, and
+                        TensorBoard the events after it: the resumed run writes them again, exactly)
     tb/                 TensorBoard events (unless --no-tensorboard): every log.csv column, the sample
                         clips' fidelity (fidelity/psnr_db, fidelity/ssim) and the sample picture
                         (samples/context_truth_imagined) at each --eval-every
@@ -32,6 +34,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -56,9 +59,9 @@ from .world_model import DiffDreamer, WorldModelBase
 
 MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel}
 
-from i2d_common.atomic import atomic_torch_save, atomic_write
+from i2d_common.atomic import atomic_torch_save, atomic_write, remove_stale_temps
 from i2d_common.graceful_stop import GracefulStop, entry_point
-from i2d_common.tensorboard_events import add_image, add_scalars, open_writer
+from i2d_common.tensorboard_events import add_image, add_scalars, open_writer, purge_from
 
 
 @dataclass
@@ -439,6 +442,7 @@ def _train(args: Args, stop_request) -> int:
     out = Path(args.out)
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out)   # what a killed run's writes left (SIGKILL)
     tb = (open_writer(out, args.tensorboard, '--no-tensorboard', who='train_world_model', fresh=not args.resume)
           if is_main else None)
 
@@ -515,6 +519,7 @@ def _train(args: Args, stop_request) -> int:
         step, epoch, epoch_pos = int(st['step']), int(st['epoch']), int(st.get('epoch_pos', 0))
         set_rng_state(st['rng'][rank] if isinstance(st['rng'], list) and rank < len(st['rng']) else st['rng'][0])
         say(f'resumed from {state_path} at step {step}')
+        purge_from(tb, step + 1)   # TensorBoard drops what a killed run logged after the checkpoint
     elif args.init_from:
         from .checkpoint import CheckpointError
         try:
@@ -563,6 +568,15 @@ def _train(args: Args, stop_request) -> int:
               'val_structure', 'val_reward', 'val_termination']
     if is_main:
         new = not (args.resume and csv_path.exists())
+        if not new:   # a killed run's rows after its checkpoint go (this run writes them again), whole rows only
+            with open(csv_path, newline='') as f:
+                kept = [r for r in csv.DictReader(f) if None not in r.values() and r['step'].isdigit()
+                        and int(r['step']) <= step]
+            text = io.StringIO()
+            keep = csv.DictWriter(text, fieldnames=fields, extrasaction='ignore')
+            keep.writeheader()
+            keep.writerows(kept)
+            atomic_write(csv_path, lambda f: f.write(text.getvalue().encode()))
         csv_file = open(csv_path, 'w' if new else 'a', newline='')
         writer = csv.DictWriter(csv_file, fieldnames=fields, extrasaction='ignore')
         if new:
