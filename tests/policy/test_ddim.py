@@ -137,6 +137,26 @@ def test_log_prob_matches_a_hand_computed_gaussian(eta):
     assert float(far) == pytest.approx(-5.0)
 
 
+def test_log_prob_over_the_executed_waypoints_only():
+    """logprob_waypoints = w: the log-probability is the mean over the first w waypoints' dimensions;
+    what the plan holds after them does not change it."""
+    model = ConstantEps(0.3)
+    g = torch.Generator().manual_seed(0)
+    x, x_next = torch.randn(2, H, NB, generator=g), torch.randn(2, H, NB, generator=g)
+    every, first3 = make(n_steps=4), make(n_steps=4, logprob_waypoints=3)
+    cond = torch.zeros(2, 32)
+    mean, std = every.step_distribution(model, x, 1, cond, eta=1.0)
+    lp = (-0.5 * ((x_next - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)).clamp(-5, 2)
+    assert torch.allclose(first3.log_prob(model, x, x_next, 1, cond, eta=1.0), lp[:, :3].flatten(1).mean(1), atol=1e-5)
+    assert torch.allclose(every.log_prob(model, x, x_next, 1, cond, eta=1.0), lp.flatten(1).mean(1), atol=1e-5)
+    later = x_next.clone()
+    later[:, 3:] += 5.0
+    assert torch.equal(first3.log_prob(model, x, later, 1, cond, eta=1.0),
+                       first3.log_prob(model, x, x_next, 1, cond, eta=1.0))
+    with pytest.raises(ValueError, match='logprob_waypoints'):
+        make(logprob_waypoints=-1)
+
+
 def test_std_floor_and_step_validation():
     s = make(n_steps=5)
     model = ConstantEps(0.0)

@@ -70,6 +70,10 @@ class DiffusionConfig:
     """Lower clamp of the per-dimension log-probability."""
     logprob_max: float = 2.0
     """Upper clamp of the per-dimension log-probability."""
+    logprob_waypoints: int = 0
+    """Average the log-probability over the first this many waypoints of the plan only (0 = all H):
+    the ones the follower executes before the next plan replaces it, so the PPO ratio (and its clip)
+    is that of the driven part of the plan and the never-executed waypoints add no noise to it."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_steps <= self.n_train_timesteps:
@@ -81,6 +85,8 @@ class DiffusionConfig:
             raise ValueError(f'min_std must be > 0 (it makes the likelihood finite), got {self.min_std}')
         if self.eta < 0:
             raise ValueError(f'eta must be >= 0, got {self.eta}')
+        if self.logprob_waypoints < 0:
+            raise ValueError(f'logprob_waypoints must be >= 0 (0 = all), got {self.logprob_waypoints}')
 
 
 def alphas_cumprod(cfg: DiffusionConfig) -> torch.Tensor:
@@ -227,8 +233,12 @@ class DDIMSampler:
         return mean, c['std']
 
     def gaussian_log_prob(self, x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor | float) -> torch.Tensor:
-        """Per-dimension N(mean, std^2) log-density of x, clamped, then averaged: (N, H, n) -> (N,)."""
+        """Per-dimension N(mean, std^2) log-density of x, clamped, then averaged (over the first
+        ``logprob_waypoints`` waypoints when set): (N, H, n) -> (N,)."""
         std = torch.as_tensor(std, dtype=x.dtype, device=x.device)
+        w = self.cfg.logprob_waypoints
+        if w > 0:
+            x, mean = x[:, :w], mean[:, :w]
         lp = -0.5 * ((x - mean) / std) ** 2 - std.log() - LOG_SQRT_2PI
         lp = lp.clamp(self.cfg.logprob_min, self.cfg.logprob_max)
         return lp.flatten(1).mean(dim=1)
