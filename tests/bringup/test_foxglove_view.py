@@ -14,6 +14,7 @@ import contextlib
 import json
 import math
 import struct
+import subprocess
 import threading
 import time
 
@@ -354,3 +355,39 @@ def test_drive_view_starts_the_installed_node_beside_the_graph():
     assert dict(specs['foxglove_view'].parameters) == {'port': 8799, 'imagine_period': 0.0}   # no world model
     assert executable_path('i2d_bringup', 'foxglove_view').exists()
     assert 'foxglove_view' not in {s.name for s in stack_specs(parse_args(['--planner', 'rule']))}
+
+
+def test_a_client_watches_the_real_graph_driven_by_drive_view(tmp_path):
+    """``drive --view`` on the real graph (bridge, rule planner, follower as processes): a Foxglove
+    client gets the camera with its plan, the scene, odometry and the step status, then drive
+    stops on SIGTERM with no process left."""
+    import signal
+    import socket
+
+    from i2d_bringup import foxglove_view as fv
+    from test_graph import start_drive
+
+    with socket.socket() as s:   # a free port for the view
+        s.bind(('127.0.0.1', 0))
+        port = s.getsockname()[1]
+    proc, lines = start_drive(tmp_path, '--mode', 'lockstep', '--view', '--view-port', str(port))
+    try:
+        need = {fv.CAMERA, fv.SCENE, fv.ODOM, fv.STATUS, fv.PLAN}
+        deadline, got = time.monotonic() + 60, {}
+        while time.monotonic() < deadline and not need <= set(got):
+            try:   # the view's server comes up with its node, maybe after the graph connected
+                _, channels, got = asyncio.run(watch(port, 30.0, need,
+                                                     only={fv.CAMERA, fv.SCENE, fv.ODOM, fv.STATUS, fv.PLAN}))
+            except OSError:
+                time.sleep(1.0)
+        assert need <= set(got), f'no message on {sorted(need - set(got))}'
+        by_topic = {c['topic']: c for c in channels}
+        img = protobuf_class(by_topic[fv.CAMERA]).FromString(got[fv.CAMERA][-1])
+        assert img.encoding == 'rgb8' and len(img.data) == img.step * img.height > 0
+        status = json.loads(got[fv.STATUS][-1])
+        assert status['scenario'] == 'day_straight' and status['stamp'] >= 0
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 143, ''.join(lines) + out
+    assert not subprocess.run(['pgrep', '-f', str(tmp_path)], capture_output=True, text=True).stdout.split()
