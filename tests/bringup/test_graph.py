@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -83,11 +84,22 @@ def test_same_seed_gives_identical_odometry(two_runs):
     assert odom_a == odom_b
 
 
+def assert_png(path: Path) -> None:
+    from PIL import Image
+
+    assert path.is_file(), path
+    with Image.open(path) as im:
+        im.verify()
+        assert im.format == 'PNG' and im.size[0] > 500, (path, im.format, im.size)
+
+
 def test_main_job_drives_with_the_shipped_dpa(tmp_path):
     """`drive` with its defaults: the DPA node on the shipped checkpoint, the bridge's camera at
-    the checkpoint's frame size, a whole lockstep episode (test_traffic: 30 m) without timeouts."""
+    the checkpoint's frame size, a whole lockstep episode (test_traffic: 30 m) without timeouts,
+    and its pictures: the episode's top-down picture with the traffic from sim/traffic (which
+    only drive subscribes here, from the first tick on) and trajectories.png."""
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'test_traffic', '--episodes', '1',
-           '--seed', '0', '--quiet', '--no-plot', '--run-dir', str(tmp_path / 'run'),
+           '--seed', '0', '--quiet', '--run-dir', str(tmp_path / 'run'),
            '--domain-id', str(free_domain_id())]
     proc = subprocess.run(cmd, env=ros_environment(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -97,6 +109,15 @@ def test_main_job_drives_with_the_shipped_dpa(tmp_path):
     log = (tmp_path / 'run' / 'logs' / 'dpa_policy.log').read_text()
     assert 'dpa_default.pt' in log, log[-2000:]
     assert not (tmp_path / 'run' / 'logs' / 'rule_planner.log').exists()
+    assert_png(tmp_path / 'run' / 'episode-1-topdown.png')
+    assert_png(tmp_path / 'run' / 'trajectories.png')
+    assert not (tmp_path / 'run' / 'episode-2-topdown.png').exists()
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith('drive: top-down picture in'))
+    m = re.search(r'\((\d+) poses, (\d+) traffic instants kept of (\d+) received\)', line)
+    poses, kept, received = map(int, m.groups())
+    assert poses == ep['steps'] + 1            # every tick's odom, the reset tick included
+    assert received == -(-ep['steps'] // 10)   # one sim/traffic per policy step (10 ticks), tick 0 included
+    assert 2 <= kept <= received
 
 
 def test_dead_node_is_reported_and_exit_is_nonzero(tmp_path):
@@ -165,7 +186,7 @@ def test_stack_listens_on_loopback_only(tmp_path):
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     stack.start()
     rclpy.init()
-    client = DriveClient(stack)
+    client = DriveClient(stack, topdown=not args.no_plot)   # as drive builds it: sim/traffic too
     try:
         client.wait_connected(expected_subscriptions(args), 30.0)
         pids = list(stack.pids().values()) + [os.getpid()]
@@ -191,13 +212,14 @@ def test_stack_listens_on_loopback_only(tmp_path):
             os.environ['ROS_DOMAIN_ID'] = old
 
 
-def start_drive(tmp_path, *extra: str) -> tuple[subprocess.Popen, list[str]]:
-    """drive (rule planner, many episodes, recorded) started and connected -> (process, its lines so far)."""
+def start_drive(tmp_path, *extra: str, plot: bool = False) -> tuple[subprocess.Popen, list[str]]:
+    """drive (rule planner, many episodes, recorded; pictures with ``plot``) started and connected
+    -> (process, its lines so far)."""
     import time
 
     cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'day_straight', '--planner', 'rule', '--quiet',
-           '--episodes', '50', '--no-plot', '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()),
-           '--record', str(tmp_path / 'bag'), *extra]
+           '--episodes', '50', *([] if plot else ['--no-plot']), '--run-dir', str(tmp_path / 'run'),
+           '--domain-id', str(free_domain_id()), '--record', str(tmp_path / 'bag'), *extra]
     proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     deadline = time.monotonic() + 120
@@ -236,11 +258,13 @@ def assert_stopped_cleanly(tmp_path, out: str) -> dict:
 def test_a_signal_stops_drive_with_one_line_its_metrics_and_a_closed_bag(tmp_path, mode, sig):
     """Ctrl-C (SIGINT) or SIGTERM mid-episode: one line, the partial episode's metrics, exit 130 / 143,
     no node left, the bag complete. In realtime mode rclpy's handler makes the spin raise
-    ExternalShutdownException (once a traceback)."""
+    ExternalShutdownException (once a traceback). In lockstep with pictures on: one top-down
+    picture per episode, the one cut short included."""
     import signal
     import time
 
-    proc, lines = start_drive(tmp_path, '--mode', mode)
+    plot = mode == 'lockstep'
+    proc, lines = start_drive(tmp_path, '--mode', mode, plot=plot)
     time.sleep(4.0)  # let it drive a little (under load the first reset may wait for discovery)
     t0 = time.monotonic()
     proc.send_signal(getattr(signal, sig))
@@ -253,6 +277,12 @@ def test_a_signal_stops_drive_with_one_line_its_metrics_and_a_closed_bag(tmp_pat
     metrics = assert_stopped_cleanly(tmp_path, out)
     if metrics['partial'] is not None:   # the signal came inside an episode (not between two)
         assert metrics['partial']['end_reason'] == 'stopped' and 'episode so far: RC' in stops[0]
+    if plot:
+        n = len(metrics['episodes']) + (metrics['partial'] is not None)
+        for k in range(1, n + 1):
+            assert_png(tmp_path / 'run' / f'episode-{k}-topdown.png')
+        assert not (tmp_path / 'run' / f'episode-{n + 1}-topdown.png').exists()
+        assert out.count('drive: top-down picture in') == n, out
     print(f'{mode} {sig}: exit {proc.returncode} {stop_s:.1f} s after the signal')
 
 

@@ -20,8 +20,14 @@ the bag, prints one line with the episode so far and the metrics, and exits 130 
 With ``--planner dpa`` the bridge's camera is set to the frame size the checkpoint was trained
 on (``--camera-size`` overrides it; a mismatch then fails at the planner's start).
 
-Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` and ``<run-dir>/trajectories.png``
-keep them.
+Per-episode metrics go to stdout; ``<run-dir>/metrics.json`` keeps them. Pictures (``--no-plot``
+turns them off): ``<run-dir>/episode-<n>-topdown.png`` per episode, a partial one cut short by a
+stop, a stall or a dead node included: the road and its lanes, the traffic at a few instants
+(from ``sim/traffic``, which ``drive`` then subscribes), the ego's path (``odom``) coloured by
+time, where the episode ended and why (:mod:`.episode_topdown`, drawn by
+:func:`i2d_sim_bridge.topdown.draw_topdown` as ``evaluate --pictures`` draws its own), and
+``<run-dir>/trajectories.png``, every episode's path on the road. A picture that fails is
+reported and costs the run nothing else.
 
 ``--imagine`` (``make run`` sets it) starts the ``diffdreamer`` node as one more process of the
 graph (the shipped world model, or ``--world-model PATH``), keeps the last episode's policy-step
@@ -159,7 +165,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='wall s a node may leave the graph waiting (lockstep: the cmd / plan of a tick; any '
                         'mode: sim/status) before drive reports which and exits 1 (0 = wait on)')
     p.add_argument('--quiet', action='store_true', help='no per-second progress lines')
-    p.add_argument('--no-plot', action='store_true', help='skip trajectories.png')
+    p.add_argument('--no-plot', action='store_true',
+                   help='no pictures: neither episode-<n>-topdown.png nor trajectories.png (and no sim/traffic '
+                        'subscription of drive\'s own)')
     args = p.parse_args(argv)
     if args.episode_seeds:
         args.episodes = len(args.episode_seeds)
@@ -292,6 +300,8 @@ def expected_subscriptions(args) -> list[tuple[str, str]]:
     if getattr(args, 'imagine', False) or getattr(args, 'video', False):
         # the frames and plans of imagined.png / the videos, from the first tick on
         pairs += [('camera/image_raw', 'drive'), ('plan', 'drive')]
+    if not getattr(args, 'no_plot', False):
+        pairs += [('sim/traffic', 'drive')]   # the traffic of the top-down pictures, from the first tick on
     if args.record is not None:
         pairs += [(t, 'bag_recorder') for t in args.record_topics]
     return pairs
@@ -310,18 +320,50 @@ def required_subscribers(args) -> list[str]:
     return [f'{t}:{n}' for t, n in sorted(counts.items())]
 
 
-def plot_trajectories(path: Path, scenario: str, trajectories, results) -> None:
-    """``trajectories.png``: every episode's odom path on the scenario's road (lane lines drawn by
-    :mod:`i2d_sim_bridge.topdown`, the same module as ``evaluate``'s pictures), each end marked by
-    its reason. ``trajectories``: ``(label, [(x, y), ...])`` per episode started, in the map frame;
-    ``results``: the EpisodeResults of those that ended. No traffic: that would need sim/traffic."""
+def plot_trajectories(path: Path, scenario: str, trajectories, results, road=None) -> None:
+    """``trajectories.png``, the overview: every episode's odom path on the scenario's road (lane
+    lines drawn by :mod:`i2d_sim_bridge.topdown`, the same module as ``evaluate``'s pictures), each
+    end marked by its reason. ``trajectories``: ``(label, [(x, y), ...])`` per episode started, in
+    the map frame; ``results``: the EpisodeResults of those that ended; ``road``: the scenario's
+    RoadLines if built already. The traffic is in each episode's own picture (:func:`write_topdown`)."""
     import numpy as np
     from i2d_sim_bridge.topdown import RoadLines, draw_paths
 
     reasons = [r.end_reason for r in results] + [''] * max(0, len(trajectories) - len(results))
     paths = [(label, np.asarray(pts, dtype=np.float64).reshape(-1, 2), reason)
              for (label, pts), reason in zip(trajectories, reasons)]
-    draw_paths(RoadLines.from_scenario(scenario), paths, title=f'{scenario}: ego paths (odom)', out=path)
+    draw_paths(road if road is not None else RoadLines.from_scenario(scenario), paths,
+               title=f'{scenario}: ego paths (odom)', out=path)
+
+
+def planner_label(args) -> str:
+    return 'DPA' if args.planner == 'dpa' else 'rule planner'
+
+
+def write_topdown(client, args, roads: dict, path: Path, result, wait: float = 1.0) -> None:
+    """``episode-<n>-topdown.png`` of the episode ``result`` ended (or cut short): what the client
+    recorded (:meth:`~.drive_client.DriveClient.finish_topdown`, ``wait``: for the final tick's
+    odom) drawn by :func:`i2d_sim_bridge.topdown.draw_topdown`; ``roads`` caches the scenario's
+    RoadLines. A failure of the picture is reported and costs the run nothing else."""
+    try:
+        if args.scenario not in roads:
+            from i2d_sim_bridge.topdown import RoadLines
+            roads[args.scenario] = RoadLines.from_scenario(args.scenario)
+        received = client.topdown.received
+        trace = client.finish_topdown(result, roads[args.scenario], wait)
+        if trace is None:
+            print(f'drive: {path.name} not written: no odom received', file=sys.stderr, flush=True)
+            return
+        trace.meta['planner'] = planner_label(args)
+        trace.draw(path)
+    except Exception as exc:  # noqa: BLE001  (the metrics matter more than the picture)
+        from rclpy.executors import ExternalShutdownException
+        if isinstance(exc, ExternalShutdownException):   # a stop while waiting for the last odom
+            raise
+        print(f'drive: {path.name} not written: {type(exc).__name__}: {exc}', file=sys.stderr, flush=True)
+        return
+    print(f'drive: top-down picture in {path} ({len(trace.pose)} poses, {len(trace.snapshots)} traffic '
+          f'instants kept of {received} received)', flush=True)
 
 
 def write_imagined(client, args, run_dir: Path, result) -> None:
@@ -331,7 +373,7 @@ def write_imagined(client, args, run_dir: Path, result) -> None:
 
     wmc = args.world_model_config
     name = 'shipped world model' if args.world_model is None else f'world model {Path(args.world_model).name}'
-    planner = 'DPA' if args.planner == 'dpa' else 'rule planner'
+    planner = planner_label(args)
     title = (f'{args.scenario} seed {result.seed}, {planner}: {name} ({wmc.image_width}x{wmc.image_height}, '
              f'P+1 = {wmc.context_frames}, H = {wmc.horizon}); episode end: {result.end_reason}')
     t0 = time.monotonic()
@@ -387,7 +429,8 @@ def main(argv=None) -> int:
         stack.start()
         rclpy.init()
         wmc = args.world_model_config
-        client = DriveClient(stack, keep_steps=0 if wmc is None else wmc.past_frames + 1 + wmc.horizon)
+        client = DriveClient(stack, keep_steps=0 if wmc is None else wmc.past_frames + 1 + wmc.horizon,
+                             topdown=not args.no_plot)
         client.watch_stalls(args.stall_timeout, args.mode == 'lockstep')
         video = None
         if args.video:
@@ -403,6 +446,7 @@ def main(argv=None) -> int:
     partial = None   # the episode a stop or a stall cut short
     tpps = args.ticks_per_policy_step or DEFAULT_TICKS_PER_POLICY_STEP
     driven_steps = 0
+    roads: dict = {}   # the scenario's road, for the top-down pictures
     try:
         t0 = time.monotonic()
         client.wait_connected(expected_subscriptions(args), args.connect_timeout)
@@ -420,6 +464,8 @@ def main(argv=None) -> int:
             driven_steps += policy_steps(result.steps, tpps)
             if video is not None:
                 write_video(client, video, run_dir / f'episode-{i + 1}.mp4')
+            if not args.no_plot:
+                write_topdown(client, args, roads, run_dir / f'episode-{i + 1}-topdown.png', result)
             if 0 < args.max_policy_steps <= driven_steps and i + 1 < args.episodes:
                 print(f'drive: {driven_steps} policy steps driven (--max-policy-steps {args.max_policy_steps}): '
                       f'no further episode', flush=True)
@@ -472,11 +518,17 @@ def main(argv=None) -> int:
         if not args.no_plot:
             try:
                 plot_trajectories(run_dir / 'trajectories.png', args.scenario, client.trajectories,
-                                  results + ([partial] if partial is not None else []))
+                                  results + ([partial] if partial is not None else []), roads.get(args.scenario))
             except Exception as exc:  # the picture must never cost the run its metrics
                 print(f'drive: top-down picture failed ({type(exc).__name__}: {exc}); plain plot instead',
                       file=sys.stderr)
                 client.plot_trajectories(run_dir / 'trajectories.png')
+            held = client.topdown.trace if client.topdown is not None else None
+            if held is not None:   # the episode cut short (or one a stop came while drawing)
+                n = held.meta.get('episode')
+                ended = {len(results): results[-1] if results else None, len(results) + 1: partial}.get(n)
+                if ended is not None:   # (the node is destroyed by now: what it received is all there is)
+                    write_topdown(client, args, roads, run_dir / f'episode-{n}-topdown.png', ended, wait=0.0)
         print(f'drive: metrics in {run_dir / "metrics.json"}')
     if args.record is not None and code == 0:
         print(f'drive: bag in {args.record}')

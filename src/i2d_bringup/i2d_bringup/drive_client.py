@@ -1,6 +1,8 @@
 """The in-process ROS side of ``drive``: waits for the graph, resets episodes, follows sim/status;
 with ``keep_steps`` (``drive --imagine``) also keeps the last episode's policy-step frames and plans
-and asks the ``diffdreamer`` node for the futures of ``imagined.png`` (:func:`imagine_end_of_episode`)."""
+and asks the ``diffdreamer`` node for the futures of ``imagined.png`` (:func:`imagine_end_of_episode`);
+with ``topdown`` (drive without ``--no-plot``) also subscribes ``sim/traffic`` and keeps each
+episode's path and traffic for its top-down picture (:class:`~i2d_bringup.episode_topdown.TopdownRecorder`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,12 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from geometry_msgs.msg import PoseArray
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
+from i2d_common.geometry import quaternion_to_yaw
 from i2d_common.image import image_to_numpy, numpy_to_image
 from i2d_common.stamps import stamp_to_ns
 from i2d_interfaces.msg import StepStatus
@@ -25,6 +29,7 @@ from i2d_sim_bridge.sim_bridge_node import NOT_READY
 from i2d_policy.actions import waypoints_to_path
 
 from . import imagined
+from .episode_topdown import TopdownRecorder
 from .processes import Stack
 from .stall import LockstepWatch, describe
 
@@ -49,10 +54,11 @@ class DriveClient(Node):
     current: tuple[int, float] | None = None
     """(seed, wall start) of the episode being driven, for :meth:`partial_result`."""
 
-    def __init__(self, stack: Stack | None = None, keep_steps: int = 0):
+    def __init__(self, stack: Stack | None = None, keep_steps: int = 0, topdown: bool = False):
         """``keep_steps`` > 0: also subscribe camera/image_raw and plan and keep that many of the
         last policy steps of the episode being driven (:class:`imagined.StepFrames`), and be a
-        client of the world model's imagine service."""
+        client of the world model's imagine service. ``topdown``: also subscribe sim/traffic and
+        record each episode for its top-down picture (:attr:`topdown`, :meth:`finish_topdown`)."""
         super().__init__('drive')
         self.stack = stack
         self.reset_client = self.create_client(ResetEpisode, 'sim/reset')
@@ -64,6 +70,10 @@ class DriveClient(Node):
         self.steps: imagined.StepFrames | None = None
         self.imagine_client = None
         self._steps_episode: int | None = None
+        self.topdown: TopdownRecorder | None = None
+        if topdown:
+            self.topdown = TopdownRecorder()
+            self.create_subscription(PoseArray, 'sim/traffic', self._on_traffic, QOS)
         if keep_steps > 0:
             self.steps = imagined.StepFrames(keep_steps)
             self.create_subscription(Image, 'camera/image_raw',
@@ -91,6 +101,28 @@ class DriveClient(Node):
         if self.trajectories:
             p = msg.pose.pose.position
             self.trajectories[-1][1].append((p.x, p.y))
+            if self.topdown is not None:
+                self.topdown.on_odom(stamp_to_ns(msg.header.stamp), p.x, p.y,
+                                     quaternion_to_yaw(msg.pose.pose.orientation))
+
+    def _on_traffic(self, msg: PoseArray) -> None:
+        rel = np.array([[q.position.x, q.position.y, quaternion_to_yaw(q.orientation)] for q in msg.poses],
+                       dtype=np.float64).reshape(-1, 3)
+        self.topdown.on_traffic(stamp_to_ns(msg.header.stamp), rel)
+
+    def finish_topdown(self, result: EpisodeResult, road, wait: float = 1.0):
+        """The episode just driven (or cut short) as an EpisodeTrace on ``road`` (RoadLines) for
+        its top-down picture, ended as ``result`` says; None without ``topdown`` or any pose.
+        Waits up to ``wait`` s for the odom of the last status's tick (still in flight when the
+        status came first; 0 once the node is destroyed)."""
+        if self.topdown is None:
+            return None
+        if wait > 0 and self.last_status is not None:
+            want = stamp_to_ns(self.last_status.header.stamp)
+            deadline = time.monotonic() + wait
+            while (self.topdown.last_stamp is None or self.topdown.last_stamp < want) and time.monotonic() < deadline:
+                rclpy.spin_once(self, timeout_sec=0.05)
+        return self.topdown.finish(result, road)
 
     def watch_stalls(self, timeout: float, lockstep: bool) -> None:
         """Report a node that stops answering for ``timeout`` s (:class:`LockstepStall` from
@@ -169,6 +201,8 @@ class DriveClient(Node):
     def run_episode(self, scenario: str, seed: int, timeout: float, progress: bool = True) -> EpisodeResult:
         self.last_status = None
         self.trajectories.append((f'{scenario} seed {seed}', []))
+        if self.topdown is not None:
+            self.topdown.start(scenario, episode=len(self.trajectories), seed=int(seed))
         t0 = time.monotonic()
         self.current = (int(seed), t0)
         self.episode = self.reset(scenario, seed)

@@ -10,6 +10,8 @@ ROS-free (numpy + matplotlib, Agg). Three pieces:
 - :class:`EpisodeTrace`: a recorder fed with a :class:`~i2d_sim_bridge.driving_env.DrivingEnv`
   (``trace.record(env)`` after each tick or policy step, ``trace.finish(status)`` at the end): the
   ego's pose per record, the traffic (x, y, yaw, length, width) per record, the end reason.
+  ``drive``, which sees only messages, fills one from ``odom`` and ``sim/traffic``
+  (``i2d_bringup.episode_topdown``), so both draw the same picture.
 - :func:`draw_topdown`: the picture. Road surface and lines; the traffic boxes at a few instants
   (coloured by time with the same colour map as the ego's path, fainter the earlier they are,
   the ego's own box outlined at each of those instants so one can see who was where at the same
@@ -37,9 +39,13 @@ END_STYLES: dict[str, tuple[str, str, str]] = {
     'off_road': ('X', '#ff7f0e', 'off road'),
     'route_complete': ('*', '#2ca02c', 'route complete'),
     'time_limit': ('s', '#7f7f7f', 'time limit'),
+    'stopped': ('P', '#1f77b4', 'stopped (signal)'),
+    'stalled': ('P', '#9467bd', 'stalled (a node stopped answering)'),
+    'node_died': ('P', '#8c564b', 'a node died'),
     '': ('o', '#000000', 'not ended'),
 }
-"""end reason -> (marker, colour, label) of the end point."""
+"""end reason -> (marker, colour, label) of the end point: the simulator's reasons, then the ones
+``drive`` gives an episode it cut short."""
 
 _CONTINUOUS = (2, 3)   # highway_env LineType.CONTINUOUS, CONTINUOUS_LINE
 _STRIPED = 1           # LineType.STRIPED
@@ -279,7 +285,8 @@ def draw_topdown(road: RoadLines, path: np.ndarray, times: np.ndarray | None = N
         times: (T,) their times [s] (default: 0, 1, 2, ...).
         snapshots: traffic at recorded instants; ``snapshots_per_panel`` of them, evenly spaced
             in driven distance, are drawn per panel, plus the last one.
-        end_reason: '', 'collision', 'off_road', 'route_complete' or 'time_limit'.
+        end_reason: '', 'collision', 'off_road', 'route_complete', 'time_limit' or one of drive's
+            (:data:`END_STYLES`); any other is drawn as a black dot labelled with it.
         out: write a PNG there (atomically); the figure is then closed and returned anyway.
     """
     import matplotlib
