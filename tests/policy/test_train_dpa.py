@@ -328,3 +328,28 @@ def test_init_actor_starts_a_fresh_run_from_trained_weights_and_refuses_a_misfit
         main(tiny_args(tmp_path / 'misfit', '--run.init_actor', trained / CKPT_NAME, '--actor.unet.dim', 16))
     with pytest.raises(SystemExit, match='cannot start from run.init_actor'):
         main(tiny_args(tmp_path / 'missing', '--run.init_actor', tmp_path / 'nothing.pt'))
+
+
+def test_weight_average_is_kept_beside_the_actors_and_resumes_exactly(tmp_path):
+    """--run.ema_decay: actors/ema_<steps>.pt hold the moving average of the weights (between the
+    start's and the current ones), checkpoint.pt keeps it, and a resumed run equals a straight one."""
+    avg = ['--run.ema_decay', '0.5', '--run.actor_every_steps', '16']
+    straight, split = tmp_path / 'straight', tmp_path / 'split'
+    main(tiny_args(straight, '--run.iterations', 4, *avg))
+    main(tiny_args(split, '--run.iterations', 2, *avg))
+    main(['--run.out_dir', str(split), '--run.resume', 'auto', '--run.iterations', '4'])
+    assert rows(split) == rows(straight)
+    names = sorted(p.name for p in (straight / 'actors').iterdir())
+    assert names == ['actor_0000016.pt', 'actor_0000032.pt', 'ema_0000016.pt', 'ema_0000032.pt'], names
+    for run in (straight, split):
+        last = DiffusionPolicyActor.from_checkpoint(run / 'actors' / 'ema_0000032.pt')
+        assert parameter_digest(last) != parameter_digest(DiffusionPolicyActor.from_checkpoint(
+            run / 'actors' / 'actor_0000032.pt'))   # an average, not the last iterate
+    assert (parameter_digest(DiffusionPolicyActor.from_checkpoint(split / 'actors' / 'ema_0000032.pt'))
+            == parameter_digest(DiffusionPolicyActor.from_checkpoint(straight / 'actors' / 'ema_0000032.pt')))
+    payload = torch.load(straight / CKPT_NAME, weights_only=True)
+    ema, now = payload['extra']['ema'], payload['state_dict']
+    assert set(ema) == set(now)   # with d = 0.5 over 4 updates: 1/16 the start's weights, not the current ones
+    assert any(v.is_floating_point() and not torch.equal(ema[k], v) for k, v in now.items())
+    with pytest.raises(SystemExit):
+        main(tiny_args(tmp_path / 'bad', '--run.ema_decay', '1.0'))

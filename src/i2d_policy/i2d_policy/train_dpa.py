@@ -183,6 +183,12 @@ class RunConfig:
     actor_every_steps: int = 0
     """Also keep the actor alone every this many env steps as actors/actor_<env steps>.pt (for
     evaluation at online-step budgets: ``evaluate --planner dpa:PATH``); 0 = never."""
+    ema_decay: float = 0.0
+    """> 0: also keep an exponential moving average of the actor's weights, updated after every
+    PPO update (ema = d * ema + (1 - d) * weights; 0.95 averages about the last 20 iterations), kept
+    beside each ``actor_every_steps`` actor as ``actors/ema_<env steps>.pt`` and in checkpoint.pt
+    (exact resume). The rollouts still use the current weights; the average is for deployment and
+    evaluation, where one iterate of a noisy PPO run may be far from the policy's recent level."""
 
 
 @dataclass
@@ -214,6 +220,8 @@ class TrainConfig:
         k = self.actor.diffusion.n_steps
         if not 0 <= self.ppo.ft_steps <= k:
             raise ValueError(f'ppo.ft_steps={self.ppo.ft_steps} must be in [0, K={k}]')
+        if not 0.0 <= self.run.ema_decay < 1.0:
+            raise ValueError(f'run.ema_decay must be in [0, 1), got {self.run.ema_decay}')
         if self.ppo.aux_label_coef > 0 and not self.ppo.train_encoder:
             raise ValueError("ppo.aux_label_coef > 0 shapes the encoder: it needs encoder.freeze other than 'all'")
         if self.run.rollout_steps < 1 or self.run.n_envs < 1 or self.run.iterations < 0:
@@ -976,7 +984,26 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                      'world_size': ddp.world_size}
             if label_head is not None:
                 extra['label_head'] = label_head.state_dict()
+            if ema is not None:
+                extra['ema'] = ema
             actor.save(out_dir / CKPT_NAME, extra=extra)
+
+    ema: dict[str, torch.Tensor] | None = None   # the weights' moving average (run.ema_decay)
+    if run.ema_decay > 0:
+        if payload is not None and 'ema' not in payload['extra']:
+            raise SystemExit(f'cannot resume {resume_path}: it holds no weight average (run.ema_decay)')
+        ema = ({k: v.to(device) for k, v in payload['extra']['ema'].items()} if payload is not None
+               else {k: v.detach().clone() for k, v in actor.state_dict().items()})
+
+    def save_average(path: Path, iteration: int) -> None:
+        """The weights' moving average as an actor checkpoint (the current weights are put back)."""
+        current = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+        actor.load_state_dict(ema)
+        try:
+            actor.save(path, extra={'env_steps': env_steps, 'iteration': iteration, 'train_config': cfg.to_dict(),
+                                    'ema_decay': run.ema_decay})
+        finally:
+            actor.load_state_dict(current)
 
     stopped_at = None
     for iteration in range(start + 1, run.iterations + 1):
@@ -1013,6 +1040,13 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                               all_reduce=ddp.all_reduce_mean if ddp.enabled else None)
         t_update = time.perf_counter() - t1
         env_steps += steps_per_iter
+        if ema is not None:
+            with torch.no_grad():
+                for name, value in actor.state_dict().items():
+                    if value.is_floating_point():
+                        ema[name].mul_(run.ema_decay).add_(value, alpha=1.0 - run.ema_decay)
+                    else:
+                        ema[name].copy_(value)
 
         # ---- 3. statistics over all ranks, logs, checkpoint
         stats = torch.tensor([len(episodes), sum(e.episode_return for e in episodes),
@@ -1062,6 +1096,8 @@ def train(cfg: TrainConfig, stop_request: Any = None,
         if ddp.main and every > 0 and env_steps // every > (env_steps - steps_per_iter) // every:
             actor.save(out_dir / 'actors' / f'actor_{env_steps:07d}.pt',
                        extra={'env_steps': env_steps, 'iteration': iteration, 'train_config': cfg.to_dict()})
+            if ema is not None:
+                save_average(out_dir / 'actors' / f'ema_{env_steps:07d}.pt', iteration)
         if ((run.checkpoint_every > 0 and iteration % run.checkpoint_every == 0) or iteration == run.iterations
                 or stop_now):
             save_checkpoint(iteration)
