@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -27,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from i2d_common.device import cpu_model
 from i2d_common.graceful_stop import entry_point
 
 
@@ -116,16 +116,6 @@ def measure(rec: Recording, intervals: list[float], repeats: int, tmp: Path) -> 
             files[interval] = (mcap.stat().st_size, *chunks_of(mcap))
             shutil.rmtree(out)
     return [Result(i, *files[i], best[i]) for i in intervals]
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path('/proc/cpuinfo').read_text().splitlines():
-            if line.startswith('model name'):
-                return line.split(':', 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def table(rec: Recording, results: list[Result]) -> str:

@@ -27,6 +27,7 @@ import threading
 import time
 from pathlib import Path
 
+from i2d_common.device import cpu_model
 from i2d_common.dds import apply_to_process, free_domain_id, ros_environment
 from i2d_common.graceful_stop import entry_point
 
@@ -180,16 +181,6 @@ def graph_throughput(scenario: str, seconds: float, config: str, seed: int = 0) 
         client.destroy_node()
         rclpy.try_shutdown()
         stack.stop()
-
-
-def cpu_model() -> str:
-    try:
-        for line in open('/proc/cpuinfo'):
-            if line.startswith('model name'):
-                return line.split(':', 1)[1].strip()
-    except OSError:
-        pass
-    return 'unknown CPU'
 
 
 @entry_point('bench_view')

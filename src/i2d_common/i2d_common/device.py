@@ -55,3 +55,18 @@ def resolve_precision(name: str, device, error: type[Exception] = ValueError) ->
     if device.type == 'cuda':
         return 'bf16' if torch.cuda.is_bf16_supported() else 'fp32'
     return 'bf16' if cpu_supports_bf16() else 'fp32'
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), for benchmark reports; the platform's own
+    description where that file is missing."""
+    import platform
+
+    try:
+        with open('/proc/cpuinfo') as f:
+            for line in f:
+                if line.startswith('model name'):
+                    return line.split(':', 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or 'unknown CPU'

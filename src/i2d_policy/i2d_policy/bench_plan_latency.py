@@ -305,14 +305,9 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
 
 # ------------------------------------------------------------------------------ report
 def machine() -> list[str]:
-    cpu = ''
-    try:
-        for line in Path('/proc/cpuinfo').read_text().splitlines():
-            if line.startswith('model name'):
-                cpu = line.split(':', 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from i2d_common.device import cpu_model
+
+    cpu = cpu_model()
     try:
         uname = subprocess.run(['uname', '-a'], capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
