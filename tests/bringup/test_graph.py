@@ -293,7 +293,9 @@ def test_a_node_that_stops_answering_is_named_not_waited_on(tmp_path, node, topi
     import signal
     import time
 
-    proc, lines = start_drive(tmp_path, '--mode', 'lockstep', '--stall-timeout', '4')
+    # 8 s: under heavy load (two suites and a training run on 2 cores) a healthy planner once took
+    # over 4 s for a plan, and the report named it instead of the stopped follower
+    proc, lines = start_drive(tmp_path, '--mode', 'lockstep', '--stall-timeout', '8')
     time.sleep(2.0)
     pid = _child_pid(proc.pid, node)
     t0 = time.monotonic()
