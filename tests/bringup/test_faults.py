@@ -115,3 +115,38 @@ def test_a_killed_recorder_leaves_a_bag_that_recovers(tmp_path):
     # every tick drive saw, but at most the one the freeze may have caught in flight
     assert seen - 1 <= recorded <= seen, (recorded, seen, rec.stdout)
     print(f'recorder killed: {recorded} of {seen} ticks recovered\n{rec.stdout}')
+
+
+def test_a_node_restarted_alone_rejoins_and_the_next_episode_runs(tmp_path):
+    """--respawn 1: pid_follower killed in episode 1 is started again, rejoins the graph, and
+    episode 2 runs to its end; episode 1 is reported as interrupted, the exit code is 0."""
+    import json
+    import subprocess
+    import sys
+
+    from i2d_common.dds import free_domain_id, ros_environment
+
+    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'test_traffic', '--planner', 'rule',
+           '--episodes', '2', '--seed', '3', '--no-plot', '--quiet', '--respawn', '1',
+           '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()), '--record', str(tmp_path / 'bag')]
+    proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line)
+        if 'graph connected' in line or not line:
+            break
+    assert 'graph connected' in lines[-1], ''.join(lines)
+    time.sleep(1.0)
+    os.kill(_child_pid(proc.pid, 'pid_follower'), signal.SIGKILL)
+    out, _ = proc.communicate(timeout=180)
+    out = ''.join(lines) + out
+    assert proc.returncode == 0, out
+    assert 'pid_follower exited with code -9 in episode 1' in out and 'rejoined the graph' in out, out
+    metrics = json.loads((tmp_path / 'run' / 'metrics.json').read_text())
+    assert len(metrics['episodes']) == 1 and metrics['episodes'][0]['end_reason'] != 'node_died', metrics
+    assert metrics['respawned'] == {'pid_follower': 1}
+    assert [e['end_reason'] for e in metrics['interrupted']] in ([], ['node_died'])
+    assert 'episode 2/2' in out
+    assert not subprocess.run(['pgrep', '-f', str(tmp_path)], capture_output=True, text=True).stdout.split()

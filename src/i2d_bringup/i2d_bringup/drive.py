@@ -161,6 +161,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument('--connect-timeout', type=float, default=120.0,
                    help='s to wait for the graph (returns as soon as it is connected; node start-up, torch import included, is slow on a busy machine)')
     p.add_argument('--episode-timeout', type=float, default=1800.0, help='wall s per episode at most')
+    p.add_argument('--respawn', type=int, default=0, metavar='N',
+                   help='restart a node that dies, up to N times per node: the episode it cut short is '
+                        'reported (metrics.json "interrupted") and the next episode runs; 0: a dead node '
+                        'ends the run')
     p.add_argument('--stall-timeout', type=float, default=30.0,
                    help='wall s a node may leave the graph waiting (lockstep: the cmd / plan of a tick; any '
                         'mode: sim/status) before drive reports which and exits 1 (0 = wait on)')
@@ -444,6 +448,8 @@ def main(argv=None) -> int:
     code = 0
     results = []
     partial = None   # the episode a stop or a stall cut short
+    interrupted = []  # episodes a dead node cut short before it was restarted (--respawn)
+    respawned: dict[str, int] = {}
     tpps = args.ticks_per_policy_step or DEFAULT_TICKS_PER_POLICY_STEP
     driven_steps = 0
     roads: dict = {}   # the scenario's road, for the top-down pictures
@@ -452,8 +458,25 @@ def main(argv=None) -> int:
         client.wait_connected(expected_subscriptions(args), args.connect_timeout)
         print(f'drive: graph connected in {time.monotonic() - t0:.1f} s', flush=True)
         for i, seed in enumerate(episode_seeds(args)):
-            result = client.run_episode(args.scenario, seed, args.episode_timeout,
-                                        progress=not args.quiet)
+            try:
+                result = client.run_episode(args.scenario, seed, args.episode_timeout,
+                                            progress=not args.quiet)
+            except NodeDied as exc:
+                respawned[exc.name] = respawned.get(exc.name, 0) + 1
+                if respawned[exc.name] > args.respawn:
+                    raise
+                cut = client.partial_result('node_died')
+                client.current = None
+                if cut is not None:
+                    interrupted.append(cut)
+                print(f'drive: {exc.name} exited with code {exc.returncode} in episode {i + 1} '
+                      f'(seed {seed}); restarting it ({respawned[exc.name]} of {args.respawn})', flush=True)
+                stack.restart(exc.name)
+                t0 = time.monotonic()
+                client.wait_connected(expected_subscriptions(args), args.connect_timeout)
+                print(f'drive: {exc.name} rejoined the graph in {time.monotonic() - t0:.1f} s; '
+                      f'episode {i + 1} is not counted, the next one runs', flush=True)
+                continue
             results.append(result)
             print(f'episode {i + 1}/{args.episodes}: {args.scenario} seed {seed}: '
                   f'RC {100 * result.route_completion:.1f}% infractions {result.infractions} '
@@ -501,7 +524,7 @@ def main(argv=None) -> int:
         bad = {n: c for n, c in codes.items() if c not in (0, -2, -9, -15, 130, 143, None)}
         if bad and code == 0:
             print(f'drive: nodes exited uncleanly: {bad}', file=sys.stderr)
-    if results or partial is not None:
+    if results or partial is not None or interrupted:
         from i2d_sim_bridge.metrics import format_table, summarize
         summary = summarize(results) if results else {}
         print(format_table(results + ([partial] if partial is not None else [])))
@@ -513,6 +536,7 @@ def main(argv=None) -> int:
         (run_dir / 'metrics.json').write_text(json.dumps(
             {'summary': summary, 'episodes': [r.as_dict() for r in results],
              'partial': None if partial is None else partial.as_dict(),
+             'interrupted': [r.as_dict() for r in interrupted], 'respawned': respawned,
              'ticks_per_policy_step': tpps, 'policy_steps': driven_steps,
              'args': {k: str(v) for k, v in vars(args).items()}}, indent=2))
         if not args.no_plot:

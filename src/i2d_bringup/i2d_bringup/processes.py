@@ -81,6 +81,22 @@ class Stack:
                 node_command(spec), env=self.env, stdout=log, stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL, start_new_session=True)
 
+    def restart(self, name: str) -> None:
+        """Start node ``name`` again after it exited (its output appended to the same log)."""
+        spec = next((s for s in self.specs if s.name == name), None)
+        if spec is None:
+            raise KeyError(f'no node {name} in this stack')
+        old = self.procs.get(name)
+        if old is not None and old.poll() is None:
+            raise RuntimeError(f'node {name} is still running (pid {old.pid})')
+        if name in self._logs:
+            self._logs[name].close()
+        log = open(self.log_dir / f'{name}.log', 'ab')
+        self._logs[name] = log
+        self.procs[name] = subprocess.Popen(
+            node_command(spec), env=self.env, stdout=log, stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL, start_new_session=True)
+
     def log_tail(self, name: str, lines: int = 30) -> str:
         try:
             text = (self.log_dir / f'{name}.log').read_text(errors='replace')
