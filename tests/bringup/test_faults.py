@@ -122,22 +122,10 @@ def test_a_node_restarted_alone_rejoins_and_the_next_episode_runs(tmp_path):
     episode 2 runs to its end; episode 1 is reported as interrupted, the exit code is 0."""
     import json
     import subprocess
-    import sys
 
-    from i2d_common.dds import free_domain_id, ros_environment
-
-    cmd = [sys.executable, '-m', 'i2d_bringup.drive', '--scenario', 'test_traffic', '--planner', 'rule',
-           '--episodes', '2', '--seed', '3', '--no-plot', '--quiet', '--respawn', '1',
-           '--run-dir', str(tmp_path / 'run'), '--domain-id', str(free_domain_id()), '--record', str(tmp_path / 'bag')]
-    proc = subprocess.Popen(cmd, env=ros_environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if 'graph connected' in line or not line:
-            break
-    assert 'graph connected' in lines[-1], ''.join(lines)
+    # drive's options take their last value: a short scenario, two episodes, one restart allowed
+    proc, lines = start_drive(tmp_path, '--scenario', 'test_traffic', '--episodes', '2', '--seed', '3',
+                              '--respawn', '1')
     time.sleep(1.0)
     os.kill(_child_pid(proc.pid, 'pid_follower'), signal.SIGKILL)
     out, _ = proc.communicate(timeout=180)
