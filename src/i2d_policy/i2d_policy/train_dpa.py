@@ -896,9 +896,10 @@ def train(cfg: TrainConfig, stop_request: Any = None,
                   'update': torch.Generator().manual_seed(run.seed * 7919 + 104729 + ddp.rank)}
     eval_ref: dict[str, float] = {}
     pretrain_logs: dict[str, float] = {}
+    init_extra: dict[str, Any] = {}   # the extra of run.init_actor's checkpoint (a run's holds its label head)
     if payload is None and run.init_actor:
         try:
-            actor.load(run.init_actor)
+            init_extra = actor.load(run.init_actor) or {}
         except (OSError, ValueError) as exc:
             raise SystemExit(f'cannot start from run.init_actor: {exc}') from exc
         actor.eval()
@@ -933,7 +934,6 @@ def train(cfg: TrainConfig, stop_request: Any = None,
             label_head.load_state_dict(payload['extra']['label_head'])
     fit_label_head = False   # a trained actor's features without their head: fit it on the first rollout
     if label_head is not None and payload is None and run.init_actor:
-        init_extra = DiffusionPolicyActor.read_checkpoint(run.init_actor).get('extra') or {}
         if isinstance(init_extra, dict) and 'label_head' in init_extra:   # a run's checkpoint.pt keeps it
             label_head.load_state_dict(init_extra['label_head'])
             log(f'[init] auxiliary label head from {run.init_actor}')
