@@ -32,10 +32,13 @@ best effort KEEP_LAST 2 (matches a sensor-data camera as well as a reliable one;
 dropped rather than queued behind a slow plan).
 
 Latency (``docs/benchmarks/dpa_latency.md``, ``python -m i2d_policy.bench_plan_latency``):
-``fast_path = 'traced'`` (the default) runs the per-frame backbone, the transformer + MLP and the
-U-Net's per-step part as ``torch.jit.trace`` + ``freeze`` graphs, each checked against the eager
-modules at start (a mismatch falls back to eager with a warning); ``'unrolled'`` also traces the
-whole K-step DDIM loop into one graph; ``'eager'`` runs plain PyTorch.
+``fast_path = 'native'`` (the default) runs the per-frame backbone and the transformer + MLP as
+``torch.jit.trace`` + ``freeze`` graphs, each checked against the eager modules at start (a
+mismatch falls back to eager with a warning), and the K DDIM steps of the U-Net in one call of a C
+kernel built at first use (:mod:`i2d_policy.native_sampler`), checked against the torch sampler at
+start (no compiler, a failed build or a mismatch: 'unrolled', with a warning); ``'traced'`` traces
+the U-Net's per-step part instead; ``'unrolled'`` the whole K-step DDIM loop into one graph;
+``'eager'`` runs plain PyTorch.
 
 The file holds the core (:class:`DPAPlannerConfig`, :class:`DPAPlanner`, :func:`build_actor`,
 :func:`plan_seed`, :class:`PeriodicReplanner`: no rclpy calls, numpy/torch in and out, used by the
@@ -74,9 +77,14 @@ from .ddim import DDIMSampler
 from .dpa import DiffusionPolicyActor, DPAConfig
 from .state_encoder import FrameContext, StateEncoder
 
-FAST_PATHS = ('traced', 'unrolled', 'traced_unet', 'eager')
-"""'traced': encoder parts and the U-Net step traced; 'unrolled': also the whole DDIM loop;
-'traced_unet': only the U-Net step (``DiffusionPolicyActor.trace_unet``); 'eager': plain PyTorch."""
+FAST_PATHS = ('native', 'traced', 'unrolled', 'traced_unet', 'eager')
+"""'native': encoder parts traced, the whole K-step DDIM loop over the U-Net in one call of a small
+C kernel (:mod:`i2d_policy.native_sampler`; falls back to 'unrolled' where it cannot be built);
+'traced': encoder parts and the U-Net step traced; 'unrolled': also the whole DDIM loop as one
+TorchScript graph; 'traced_unet': only the U-Net step (``DiffusionPolicyActor.trace_unet``);
+'eager': plain PyTorch."""
+NATIVE_TOLERANCE = 1e-3
+"""Largest |native - torch| of a plan's x0 (in [-1, 1]) accepted by the start-up check."""
 REPLAN_MODES = ('status', 'period')
 PERIOD_RESET_GAP = 4.0
 """Period mode: a gap of more than this many periods between frames resets the context."""
@@ -112,9 +120,12 @@ class DPAPlannerConfig:
     eta: float = -1.0
     """DDIM eta: 0 = deterministic DDIM; > 0 stochastic (1 = the policy PPO fine-tunes); -1 = the
     checkpoint's recommendation (``export_actor --eta``), 0 where it names none or for a random init."""
-    fast_path: str = 'unrolled'
-    """One of :data:`FAST_PATHS`. 'unrolled' is the fastest plan (one graph for the K steps) and
-    costs a few seconds of tracing at start (K = 50: ~2 s); 'traced' starts faster."""
+    fast_path: str = 'native'
+    """One of :data:`FAST_PATHS`. 'native' is the fastest plan (the K steps in one C call; the
+    kernel is compiled once per machine, ~1 s, then cached; checked against the torch sampler at
+    start) and falls back to 'unrolled' (one TorchScript graph for the K steps, a few seconds of
+    tracing at start: K = 50 ~2-3 s) where there is no C compiler or the check fails; 'traced'
+    starts fastest."""
     threads: int = 1
     """torch intra-op threads of the sampler (0 = leave torch's default). The U-Net's batch-1
     steps are per-op overhead bound: a second thread does not make them faster."""
@@ -386,18 +397,26 @@ class DPAPlanner:
                     raise PlannerSetupError(f'checkpoint {cfg.checkpoint!r}: {exc}') from exc
             self.eta = 0.0 if recommended is None else recommended
         self.fast_path = cfg.fast_path
+        """The path that runs: cfg.fast_path, or 'unrolled' where 'native' fell back."""
+        self.fallback_reason = ''
+        """Why 'native' fell back to 'unrolled' (empty when it did not)."""
         self._encoder: Any = actor.encoder
         self._eps_net: Any = None
         self._loop: Any = None
+        self._native: Any = None
         self.timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        if cfg.fast_path in ('traced', 'unrolled'):
+        if cfg.fast_path in ('traced', 'unrolled', 'native'):
             self._encoder = self._checked_encoder()
         if eps_net is not None:
             self._eps_net = eps_net
         elif cfg.fast_path in ('traced', 'traced_unet'):
             self._eps_net = actor.trace_unet(1)
-        if cfg.fast_path == 'unrolled' and eps_net is None:
+        if cfg.fast_path == 'native' and eps_net is None:
+            self._native = self._checked_native()
+            if self._native is None:
+                self.fast_path = 'unrolled'
+        if self.fast_path == 'unrolled' and eps_net is None:
             self._loop = self._trace_loop()
         self.setup_seconds = time.perf_counter() - t0
         self.context = FrameContext(self._encoder)
@@ -420,6 +439,48 @@ class DPAPlanner:
             self._log(f'traced encoder differs from eager by {err:.3g}; running it eager')
             return self.actor.encoder
         return traced
+
+    def _checked_native(self) -> Any:
+        """The native sampler, checked against the torch sampler on a random state; None (and
+        ``fallback_reason`` set, logged) where it cannot run here or differs."""
+        from .native_sampler import NativeDDIM, NativeUnavailable
+        try:
+            if self.device.type != 'cpu':
+                raise NativeUnavailable(f'runs on the CPU only (device {self.device})')
+            native = NativeDDIM(self.actor.unet, self.actor.sampler, self.eta)
+            err = self._native_error(native)
+            if not err <= NATIVE_TOLERANCE:
+                raise NativeUnavailable(f'differs from the torch sampler by {err:.3g} (> {NATIVE_TOLERANCE:g})')
+        except Exception as exc:  # noqa: BLE001 - any failure falls back to the TorchScript loop
+            self.fallback_reason = f'{type(exc).__name__}: {exc}'
+            self._log(f"fast_path 'native' unavailable ({self.fallback_reason}); using 'unrolled'")
+            return None
+        return native
+
+    def _native_error(self, native: Any, seed: int = 12345) -> float:
+        """Largest |native - torch sampler| of x0 for a random state (the same noise)."""
+        a = self.action_space
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            state = torch.randn(1, self.actor.cfg.encoder.state_dim)
+        ref = self.actor.sampler.sample(self.actor.unet, state, seed=seed, eta=self.eta,
+                                        horizon=a.horizon, n_bins=a.n_bins).x0
+        x, noise = self._draw(seed)
+        got = native.sample(state, x, noise)
+        return float((got - ref).abs().max())
+
+    def _draw(self, seed: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The initial noise and per-step noise of a plan: the same draws, in the same order, as
+        DDIMSampler.sample (x, then the clipped per-step noise; none for eta = 0)."""
+        s, a = self.actor.sampler, self.action_space
+        k, shape = s.n_steps, (1, a.horizon, a.n_bins)
+        gen = torch.Generator(device=self.device).manual_seed(int(seed))
+        x = torch.randn(shape, generator=gen, device=self.device)
+        noise = None
+        if self.eta > 0:
+            noise = torch.randn((k,) + shape, generator=gen, device=self.device)
+            noise.clamp_(-s.cfg.noise_clip, s.cfg.noise_clip)
+        return x, noise
 
     def _trace_loop(self) -> Any:
         a, s = self.action_space, self.actor.sampler
@@ -485,7 +546,9 @@ class DPAPlanner:
     def describe(self) -> str:
         h, w = self.image_size
         return (f'{self.source}; K={self.n_steps}, P={self.context_length}, {w}x{h}, eta {self.eta:g}, '
-                f'{self.fast_path}, {self.device}, {self.threads} thread(s), '
+                f'{self.fast_path}'
+                + (f' (native unavailable: {self.fallback_reason})' if self.fallback_reason else '')
+                + f', {self.device}, {self.threads} thread(s), '
                 + (self.encoder_choice or f'encoder threads: {self.encoder_threads}'))
 
     # -------------------------------------------------------------- planning
@@ -515,7 +578,11 @@ class DPAPlanner:
         """K denoising steps from ``state`` with noise from ``seed`` -> (H,) int64 bins."""
         t0 = time.perf_counter()
         a = self.action_space
-        if self._loop is not None:
+        if self._native is not None:
+            with torch.inference_mode():
+                x, noise = self._draw(seed)
+                x0 = self._native.sample(state, x, noise)
+        elif self._loop is not None:
             x0 = self._sample_unrolled(state, seed)
         else:  # the sampler itself (predict_action would also run the value head)
             x0 = self.actor.sampler.sample(self._eps_net or self.actor.unet, state, seed=int(seed),
