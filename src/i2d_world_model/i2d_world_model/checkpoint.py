@@ -183,3 +183,40 @@ def load_state(model: nn.Module, path, payload: dict[str, Any], model_config: Wo
     except RuntimeError as e:
         raise CheckpointError(f'{path}: weights do not fit the model: {e}') from e
     return [name for name, added in (('plan-warp guide', widen), ('termination head', new_head)) if added]
+
+
+def stored_kind(path: str | os.PathLike) -> str:
+    """The 'kind' of a world-model checkpoint ('diffdreamer', 'autoregressive', 'latent'); CheckpointError
+    if the file is not one (FileNotFoundError if absent)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f'world-model checkpoint not found: {path}')
+    try:
+        payload = torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f'{path} is not a readable checkpoint (corrupt or not written by '
+                              f'torch.save): {type(e).__name__}: {e}') from e
+    if not isinstance(payload, dict) or payload.get('format') != FORMAT:
+        raise CheckpointError(f'{path} is not an {FORMAT} checkpoint')
+    return str(payload.get('kind'))
+
+
+def model_class(kind: str):
+    """The world-model class of a checkpoint kind."""
+    from .autoregressive import AutoregressiveWorldModel
+    from .latent_world_model import LatentWorldModel
+    from .world_model import DiffDreamer
+    classes = {c.kind: c for c in (DiffDreamer, AutoregressiveWorldModel, LatentWorldModel)}
+    if kind not in classes:
+        raise CheckpointError(f'unknown world-model kind {kind!r} (known: {sorted(classes)})')
+    return classes[kind]
+
+
+def load_any(path: str | os.PathLike, state_encoder=None, map_location='cpu'):
+    """Load a world-model checkpoint of any kind with its own class (`model_class(stored_kind(path))`)."""
+    return model_class(stored_kind(path)).load(path, state_encoder=state_encoder, map_location=map_location)
+
+
+def model_for_config(config: WorldModelConfig):
+    """A fresh (random-init) world model for a config: LatentWorldModel for space 'latent', else DiffDreamer."""
+    return model_class('latent' if config.space == 'latent' else 'diffdreamer')(config)

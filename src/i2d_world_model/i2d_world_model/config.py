@@ -256,10 +256,29 @@ class PlanWarpConfig(_DictMixin):
 
 
 @dataclass(frozen=True)
+class LatentConfig(_DictMixin):
+    """The frame autoencoder of `space = 'latent'` (frame_autoencoder.py): frames 3 x h x w <->
+    latents channels x h/4 x w/4."""
+
+    channels: int = 8
+    """Latent channels C per h/4 x w/4 cell."""
+    ae_channels: tuple[int, int] = (48, 64)
+    """Conv widths of the autoencoder at h/2 and h/4."""
+    latent_std: float = 0.5
+    """Standard deviation of the standardised latents (= edm.sigma_data, the spread EDM's
+    preconditioning assumes)."""
+
+    def __post_init__(self) -> None:
+        _check(self.channels >= 1, 'latent.channels must be >= 1')
+        _check(len(self.ae_channels) == 2 and min(self.ae_channels) >= 1, 'latent.ae_channels: two positive widths')
+        _check(self.latent_std > 0, 'latent.latent_std must be > 0')
+
+
+@dataclass(frozen=True)
 class WorldModelConfig(_DictMixin):
     """The whole world model: frame geometry, clip layout and the component configs."""
 
-    ADDED_LATER = ('plan_warp', 'warp', 'termination_head')
+    ADDED_LATER = ('plan_warp', 'warp', 'termination_head', 'latent')
     ABSENT_AS = {'termination_head': False}  # checkpoints written before the head have none
 
     image_height: int = 64
@@ -271,7 +290,8 @@ class WorldModelConfig(_DictMixin):
     horizon: int = 9
     """H: future frames imagined per call, one policy step apart (= trajectory waypoints = rewards)."""
     space: str = 'pixel'
-    """'pixel' (diffusion on the frames themselves). Only pixel space is implemented (see world_model.py)."""
+    """'pixel' (diffusion on the frames themselves: DiffDreamer, the autoregressive baseline) or
+    'latent' (on the frame autoencoder's latents: latent_world_model.py, `config.latent`)."""
     unet: VideoUNetConfig = field(default_factory=VideoUNetConfig)
     """The denoiser network."""
     edm: EDMConfig = field(default_factory=EDMConfig)
@@ -287,6 +307,8 @@ class WorldModelConfig(_DictMixin):
     plus its validity mask, as input channels (plan_warp.py; DiffDreamer only)."""
     warp: PlanWarpConfig = field(default_factory=PlanWarpConfig)
     """Camera geometry and heading model of the plan warp (used when plan_warp is on)."""
+    latent: LatentConfig = field(default_factory=LatentConfig)
+    """The frame autoencoder (used when space is 'latent')."""
     termination_head: bool = True
     """Also predict, from the reward head's features, the probability that the episode terminates
     (collision, off-road) at each future step (termination_head.py; DreamerV3's continue head, not
@@ -295,11 +317,16 @@ class WorldModelConfig(_DictMixin):
     def __post_init__(self) -> None:
         _check(self.past_frames >= 0, 'past_frames must be >= 0')
         _check(self.horizon >= 1, 'horizon must be >= 1')
-        _check(self.space == 'pixel', "space must be 'pixel' (the latent variant was measured, not kept)")
-        div = self.unet.patch_size * 2 ** (len(self.unet.channels) - 1)
+        _check(self.space in ('pixel', 'latent'), "space must be 'pixel' or 'latent'")
+        div = self.unet.patch_size * 2 ** (len(self.unet.channels) - 1) * (4 if self.space == 'latent' else 1)
         _check(self.image_height % div == 0 and self.image_width % div == 0,
                f'image size {self.image_height}x{self.image_width} must be divisible by '
-               f'patch_size * 2^(levels-1) = {div}')
+               f'patch_size * 2^(levels-1){" * 4 (the latent)" if self.space == "latent" else ""} = {div}')
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        """(C, h/4, w/4) of one frame's latent (space 'latent')."""
+        return (self.latent.channels, self.image_height // 4, self.image_width // 4)
 
     @property
     def context_frames(self) -> int:
@@ -353,5 +380,30 @@ def large() -> WorldModelConfig:
     )
 
 
-PRESETS = {'tiny': tiny, 'default': default, 'large': large}
+def latent() -> WorldModelConfig:
+    """CPU preset for imagination faster than the simulator (latent_world_model.py): 64 x 64 frames
+    as 8 x 16 x 16 latents of a frame autoencoder, one future frame per denoiser call (the context
+    stacked on channels, DIAMOND style; H = 9 by rolling it out), a 2-D U-Net at 16 / 8 / 4 with
+    channels (32, 64, 96), the plan-warp guide warped in latent space, 1 Euler step (measured:
+    docs/world_model_training.md, "Imagination cheaper than the simulator")."""
+    return WorldModelConfig(
+        space='latent', plan_warp=True, edm=EDMConfig(n_sampling_steps=1),
+        unet=VideoUNetConfig(patch_size=1, channels=(32, 64, 96), temporal_from_level=3, temporal_kind='conv',
+                             temporal_kernel=1),
+    )
+
+
+def tiny_latent() -> WorldModelConfig:
+    """Unit-test preset of the latent model: 16x16 frames (4 x 4 x 4 latents), a few thousand parameters."""
+    return WorldModelConfig(
+        image_height=16, image_width=16, space='latent', plan_warp=True, edm=EDMConfig(n_sampling_steps=1),
+        latent=LatentConfig(channels=4, ae_channels=(8, 8)),
+        unet=VideoUNetConfig(patch_size=1, channels=(8, 16), temporal_from_level=2, temporal_kind='conv',
+                             temporal_kernel=1, temporal_heads=2, cond_dim=16, norm_groups=4),
+        trajectory=TrajectoryConfig(n_frequencies=2),
+        reward=RewardHeadConfig(state_dim=8, hidden=16, fallback_encoder_channels=4),
+    )
+
+
+PRESETS = {'tiny': tiny, 'default': default, 'large': large, 'latent': latent, 'tiny_latent': tiny_latent}
 """Preset name -> function returning a fresh WorldModelConfig."""

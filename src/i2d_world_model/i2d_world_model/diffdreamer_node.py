@@ -59,7 +59,8 @@ from i2d_interfaces.srv import ImagineFutures
 from i2d_policy.actions import path_to_waypoints
 
 from . import config as C
-from .checkpoint import CheckpointError
+from .checkpoint import CheckpointError, model_for_config, stored_kind
+from .latent_world_model import LatentWorldModel
 from .world_model import DiffDreamer
 
 SERVICE = 'world_model/imagine'
@@ -129,7 +130,7 @@ def build_model(cfg: ServerConfig) -> DiffDreamer:
         if cfg.preset not in C.PRESETS:
             raise WorldModelSetupError(f'preset must be one of {sorted(C.PRESETS)}, got {cfg.preset!r}')
         torch.manual_seed(cfg.random_init_seed)
-        model = DiffDreamer(C.PRESETS[cfg.preset]()).to(device)
+        model = model_for_config(C.PRESETS[cfg.preset]()).to(device)
     else:
         path = shipped_checkpoint()
         if not path.is_file():
@@ -154,7 +155,8 @@ def _load(path: str, device: torch.device, shipped: bool = False) -> DiffDreamer
     checkpoint, truncated, another model kind, a config this code cannot read, weights that do not
     fit -- is a WorldModelSetupError naming the file."""
     try:
-        return DiffDreamer.load(path, map_location=device)
+        cls = LatentWorldModel if stored_kind(path) == LatentWorldModel.kind else DiffDreamer
+        return cls.load(path, map_location=device)
     except (CheckpointError, FileNotFoundError) as exc:
         what = 'the shipped world model' if shipped else 'world-model checkpoint'
         hint = (' (replace it, e.g. git checkout src/i2d_world_model/models/, or set checkpoint:=PATH)'

@@ -459,10 +459,13 @@ def main(argv=None) -> int:
 
     models = []
     if args.checkpoint:
-        dd = DiffDreamer.load(args.checkpoint).eval()
+        from .checkpoint import stored_kind
+        from .latent_world_model import LatentWorldModel
+        latent = stored_kind(args.checkpoint) == LatentWorldModel.kind
+        dd = (LatentWorldModel if latent else DiffDreamer).load(args.checkpoint).eval()
         if args.guidance is not None:
             set_edm(dd, guidance_scale=float(args.guidance))
-        models.append(('diffdreamer', dd))
+        models.append(('latent' if latent else 'diffdreamer', dd))
     if args.baseline:
         models.append(('autoregressive', AutoregressiveWorldModel.load(args.baseline).eval()))
     if not models:

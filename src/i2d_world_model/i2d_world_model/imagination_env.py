@@ -9,6 +9,11 @@ policy steps (default 1, as the paper's DPA training does): the first `stride` i
 slide into the rolling window of the P+1 most recent frames, and the reward is the sum of their
 predicted rewards. The other H - stride imagined frames are discarded (they stay in `info`).
 
+A latent world model (`imagines_latents`, latent_world_model.py) is asked for the first `stride`
+frames only (`n_frames`), and the env keeps the latents of its window beside the frames
+(`latents`, passed back as `context_latents`), so a step encodes nothing and decodes only the
+frames it keeps; `info['frames']` then holds those `stride` frames.
+
 Works with any world model that has `config` (context_frames, horizon) and
 `imagine(context, trajectory, seed, n_steps) -> {'frames', 'rewards'[, 'terminations']}`:
 DiffDreamer and the autoregressive baseline. The DPA's trainer talks to it through
@@ -60,6 +65,8 @@ class ImaginationEnv:
         self._device = next(model.parameters()).device if hasattr(model, 'parameters') else torch.device('cpu')
         self.generator = make_generator(seed, self._device) if seed is not None else None
         self.window: torch.Tensor | None = None
+        self.latents: torch.Tensor | None = None
+        """(N, P+1, C, h/4, w/4) latents of the window (latent world models only, else None)."""
         self.t = 0
 
     def reset(self, context_frames, seed: int | None = None) -> torch.Tensor:
@@ -71,8 +78,25 @@ class ImaginationEnv:
         if seed is not None:
             self.generator = make_generator(seed, self._device)
         self.window = frames.to(self._device).clone()
+        self.latents = self._encode(self.window)
         self.t = 0
         return self.window.clone()
+
+    @property
+    def latent(self) -> bool:
+        """The model imagines in latent space and keeps a latent window (latent_world_model.py)."""
+        return bool(getattr(self.model, 'imagines_latents', False))
+
+    def _encode(self, frames: torch.Tensor) -> torch.Tensor | None:
+        return self.model.encode_frames(frames) if self.latent else None
+
+    def restart(self, i: int, context_frames, latents: torch.Tensor | None = None) -> None:
+        """Replace episode i's window by new context frames (P+1, 3, h, w) uint8 (an automatic reset);
+        latents: their latents, else encoded here (latent models)."""
+        frames = torch.as_tensor(context_frames).to(self._device)
+        self.window[i] = frames
+        if self.latents is not None:
+            self.latents[i] = self._encode(frames[None])[0] if latents is None else latents.to(self.latents.device)
 
     def step(self, trajectory) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
         """Imagine H frames for the (N, H, 2) trajectories, advance `stride` steps.
@@ -86,7 +110,13 @@ class ImaginationEnv:
         """
         if self.window is None:
             raise RuntimeError('call reset() before step()')
-        out = self.model.imagine(self.window, trajectory, seed=self.generator, n_steps=self.n_steps)
+        if self.latent:
+            out = self.model.imagine(self.window, trajectory, seed=self.generator, n_steps=self.n_steps,
+                                     n_frames=self.stride, context_latents=self.latents)
+            self.latents = torch.cat([self.latents, out['latents'][:, :self.stride]],
+                                     dim=1)[:, -self.n_context:].contiguous()
+        else:
+            out = self.model.imagine(self.window, trajectory, seed=self.generator, n_steps=self.n_steps)
         frames, rewards = out['frames'], out['rewards']
         self.window = torch.cat([self.window, frames[:, :self.stride]], dim=1)[:, -self.n_context:].contiguous()
         reward = rewards[:, :self.stride].sum(dim=1)

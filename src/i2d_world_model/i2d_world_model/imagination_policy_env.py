@@ -290,7 +290,7 @@ class ImaginationPolicyEnv:
     def _start_episode(self, i: int) -> None:
         """Automatic reset of sub-env i: a newly drawn context in its row of the window."""
         self._context[i] = self._draw_context()
-        self._imagination.window[i] = self._context_frames(self._context[i]).to(self._imagination.window.device)
+        self._imagination.restart(i, self._context_frames(self._context[i]))
         self._t[i], self._return[i] = 0, 0.0
         self._episode[i] += 1
 
@@ -304,7 +304,9 @@ class ImaginationPolicyEnv:
                 'n_contexts': len(self.contexts), 'window': self._imagination.window.detach().cpu().clone(),
                 't': list(self._t), 'returns': list(self._return), 'contexts': list(self._context),
                 'episodes': list(self._episode), 'context_rng': self._context_gen.get_state(),
-                'noise_rng': self._imagination.generator.get_state()}
+                'noise_rng': self._imagination.generator.get_state(),
+                **({'latents': self._imagination.latents.detach().cpu().clone()}
+                   if self._imagination.latents is not None else {})}
 
     def set_state(self, state: dict[str, Any]) -> torch.Tensor:
         """Restore :meth:`get_state` -> the current obs. ValueError if the state is another env's."""
@@ -322,6 +324,11 @@ class ImaginationPolicyEnv:
             raise ValueError(f'env state window is {tuple(window.shape)} {window.dtype}, expected {want} uint8')
         self._seed = int(state['seed'])
         self._imagination.reset(window, seed=0)   # places the window; the generator is restored below
+        if self._imagination.latents is not None and state.get('latents') is not None:
+            lat = torch.as_tensor(state['latents'])
+            if tuple(lat.shape) != tuple(self._imagination.latents.shape):
+                raise ValueError(f'env state latents are {tuple(lat.shape)}, expected {tuple(self._imagination.latents.shape)}')
+            self._imagination.latents = lat.to(self._imagination.latents.device).clone()
         self._imagination.generator.set_state(state['noise_rng'])
         self._context_gen = torch.Generator()
         self._context_gen.set_state(state['context_rng'])

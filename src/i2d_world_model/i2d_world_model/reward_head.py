@@ -41,24 +41,33 @@ def window_index(n_context: int, horizon: int, device=None) -> torch.Tensor:
 class FallbackStateEncoder(nn.Module):
     """Small conv encoder used when no state encoder is given: (N, P+1, 3, h, w) uint8 -> (N, state_dim)."""
 
-    def __init__(self, n_context: int, state_dim: int, channels: int):
+    def __init__(self, n_context: int, state_dim: int, channels: int, latent_channels: int = 0):
         super().__init__()
         c = channels
-        self.frame_net = nn.Sequential(
-            nn.Conv2d(3, c, 4, stride=2, padding=1), nn.SiLU(),
-            nn.Conv2d(c, 2 * c, 4, stride=2, padding=1), nn.SiLU(),
-            nn.Conv2d(2 * c, 2 * c, 3, stride=2, padding=1), nn.SiLU(),
-            nn.AdaptiveAvgPool2d(1), nn.Flatten(),
-        )
+        self.latent = latent_channels > 0
+        if self.latent:  # frame-autoencoder latents (C, h/4, w/4), float: the pixel net without its first 4x
+            self.frame_net = nn.Sequential(
+                nn.Conv2d(latent_channels, 2 * c, 3, padding=1), nn.SiLU(),
+                nn.Conv2d(2 * c, 2 * c, 3, stride=2, padding=1), nn.SiLU(),
+                nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+            )
+        else:
+            self.frame_net = nn.Sequential(
+                nn.Conv2d(3, c, 4, stride=2, padding=1), nn.SiLU(),
+                nn.Conv2d(c, 2 * c, 4, stride=2, padding=1), nn.SiLU(),
+                nn.Conv2d(2 * c, 2 * c, 3, stride=2, padding=1), nn.SiLU(),
+                nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+            )
         self.feature_dim = 2 * c
         self.n_context = n_context
         self.head = nn.Sequential(nn.Linear(n_context * 2 * c, 2 * state_dim), nn.SiLU(),
                                   nn.Linear(2 * state_dim, state_dim))
 
     def frame_features(self, frames: torch.Tensor) -> torch.Tensor:
-        """(B, T, 3, h, w) uint8 -> (B, T, feature_dim)."""
+        """(B, T, 3, h, w) uint8 (or, for a latent encoder, (B, T, C, h/4, w/4) latents) -> (B, T, feature_dim)."""
         b, t = frames.shape[:2]
-        x = frames.flatten(0, 1).float() / 127.5 - 1.0
+        x = frames.flatten(0, 1)
+        x = x if self.latent else x.float() / 127.5 - 1.0
         return self.frame_net(x).view(b, t, -1)
 
     def from_features(self, feats: torch.Tensor) -> torch.Tensor:
@@ -77,9 +86,13 @@ class RewardHead(nn.Module):
         self.n_context = cfg.context_frames
         self.horizon = cfg.horizon
         self.state_dim = cfg.reward.state_dim
+        latent = cfg.latent.channels if cfg.space == 'latent' else 0
+        if latent and state_encoder is not None:
+            raise ValueError("a latent world model's heads read its latents: an external (pixel) state encoder "
+                             'is not supported')
         if state_encoder is None:
             self.fallback = FallbackStateEncoder(cfg.context_frames, cfg.reward.state_dim,
-                                                 cfg.reward.fallback_encoder_channels)
+                                                 cfg.reward.fallback_encoder_channels, latent)
             self._external: tuple = ()
         else:
             self.fallback = None
@@ -93,13 +106,15 @@ class RewardHead(nn.Module):
         return self._external[0] if self._external else None
 
     def states(self, clip: torch.Tensor) -> torch.Tensor:
-        """(B, P+1+H, 3, h, w) uint8 -> (B, H, state_dim): s_hat of each future step."""
+        """(B, P+1+K, 3, h, w) uint8 -> (B, K, state_dim): s_hat of each future step (K = H, or fewer
+        for a latent model's partial imagination; latents in place of frames for a latent model)."""
         b = clip.shape[0]
-        idx = window_index(self.n_context, self.horizon, clip.device)  # (H, P+1)
+        k = clip.shape[1] - self.n_context
+        idx = window_index(self.n_context, k, clip.device)  # (K, P+1)
         if self.fallback is not None:
             feats = self.fallback.frame_features(clip)  # (B, F, C): each frame encoded once
             win = feats[:, idx]  # (B, H, P+1, C)
-            return self.fallback.from_features(win.flatten(0, 1)).view(b, self.horizon, -1)
+            return self.fallback.from_features(win.flatten(0, 1)).view(b, k, -1)
         windows = clip[:, idx].flatten(0, 1)  # (B*H, P+1, 3, h, w)
         with torch.no_grad():
             s = self.external_encoder(windows)
@@ -107,13 +122,13 @@ class RewardHead(nn.Module):
         if s.shape != (windows.shape[0], self.state_dim):
             raise ValueError(f'state encoder returned shape {tuple(s.shape)}, expected '
                              f'({windows.shape[0]}, {self.state_dim}) (config.reward.state_dim)')
-        return s.to(clip.device).view(b, self.horizon, -1)
+        return s.to(clip.device).view(b, k, -1)
 
     def inputs(self, clip: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
         """(B, H, state_dim + 2): [s_hat, a] of each future step, what the MLP (and the termination
         head, termination_head.py) reads."""
-        s = self.states(clip)  # (B, H, S)
-        a = actions_from_trajectory(trajectory.to(s.dtype))  # (B, H, 2)
+        s = self.states(clip)  # (B, K, S)
+        a = actions_from_trajectory(trajectory.to(s.dtype))[:, :s.shape[1]]  # (B, K, 2)
         return torch.cat([s, a], dim=-1)
 
     def predict(self, features: torch.Tensor) -> torch.Tensor:

@@ -54,10 +54,11 @@ from torch.utils.data import DataLoader, Sampler
 from . import config as C
 from .dataset import TRAJECTORY_SOURCES, BagClipDataset
 from .autoregressive import AutoregressiveWorldModel
+from .latent_world_model import LatentClips, LatentWorldModel
 from .termination_head import balanced_pos_weight
 from .world_model import DiffDreamer, WorldModelBase
 
-MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel}
+MODELS = {'diffdreamer': DiffDreamer, 'autoregressive': AutoregressiveWorldModel, 'latent': LatentWorldModel}
 
 from i2d_common.atomic import atomic_torch_save, atomic_write, remove_stale_temps
 from i2d_common.graceful_stop import GracefulStop, entry_point
@@ -71,10 +72,15 @@ class Args:
     out: str = 'runs/wm/run'
     """Output folder: log.csv, samples/, train_state.pt, model.pt."""
     preset: str = 'tiny'
-    """World-model preset: tiny | default | large (config.py)."""
+    """World-model preset: tiny | default | large | latent | tiny_latent (config.py; the latent ones
+    for --model latent)."""
     model: str = 'diffdreamer'
     """diffdreamer (the paper's joint H-frame model) | autoregressive (the one-step baseline of the
-    fidelity study, autoregressive.py): same config, same data, same loss terms."""
+    fidelity study, autoregressive.py): same config, same data, same loss terms | latent (one latent
+    frame per call, latent_world_model.py; needs --autoencoder for a fresh run)."""
+    autoencoder: str = ''
+    """--model latent, fresh runs: the frame autoencoder (frame_autoencoder.py's autoencoder.pt) whose
+    frozen weights the model takes (its config must match the preset's config.latent)."""
     cache_dir: str = ''
     """Per-bag .npz cache folder ('' = <bags>/.wm_cache)."""
     batch_size: int = 8
@@ -179,8 +185,10 @@ def parse_args(argv=None) -> Args:
             p.add_argument(flag, type=hints[f.name], default=f.default, help=docs.get(f.name))
     ns = p.parse_args(argv)
     args = Args(**vars(ns))
-    if args.preset not in ('tiny', 'default', 'large'):
-        p.error(f'--preset must be tiny, default or large, got {args.preset!r}')
+    if args.preset not in C.PRESETS:
+        p.error(f'--preset must be one of {", ".join(C.PRESETS)}, got {args.preset!r}')
+    if (args.model == 'latent') != (C.PRESETS[args.preset]().space == 'latent'):
+        p.error(f'--model {args.model} does not fit --preset {args.preset} (--model latent takes a latent preset)')
     if args.model not in MODELS:
         p.error(f'--model must be one of {", ".join(MODELS)}, got {args.model!r}')
     if args.plan_warp not in ('preset', 'on', 'off'):
@@ -531,6 +539,17 @@ def _train(args: Args, stop_request) -> int:
         say(f'weights initialised from {args.init_from}' + (f' (new: {", ".join(added)})' if added else ''))
         torch.manual_seed(args.seed + 1000 * rank)
     else:
+        if args.model == 'latent':
+            if not args.autoencoder:
+                raise SystemExit('train_world_model: --model latent needs --autoencoder (frame_autoencoder.py) '
+                                 'for a fresh run')
+            from .frame_autoencoder import load_autoencoder
+            ae = load_autoencoder(args.autoencoder)
+            if ae.cfg != cfg.latent:
+                raise SystemExit(f'train_world_model: --autoencoder {args.autoencoder} has config {ae.cfg}, '
+                                 f'the preset {cfg.latent}')
+            model.autoencoder.load_state_dict(ae.state_dict())
+            say(f'frame autoencoder from {args.autoencoder} (frozen)')
         if args.reward_bias_init:
             r_mean = float(np.mean([train.steps[b].rewards[t:t + cfg.horizon] for b, t in train.index]))
             last = [m for m in model.reward_head.mlp.modules() if isinstance(m, nn.Linear)][-1]
@@ -547,6 +566,10 @@ def _train(args: Args, stop_request) -> int:
     if world > 1:
         net = nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if dev_type == 'cuda' else None)
 
+    if isinstance(model, LatentWorldModel):   # every recorded frame encoded once (the autoencoder is frozen)
+        t_enc = time.monotonic()
+        train, val = LatentClips(train, model), LatentClips(val, model)
+        say(f'latents of the recorded frames encoded in {time.monotonic() - t_enc:.1f} s')
     sampler = EpochSampler(len(train), args.batch_size, world, rank, args.seed)
     sampler.set_epoch(epoch, skip_batches=epoch_pos)
     loader = DataLoader(train, batch_size=args.batch_size, sampler=sampler, drop_last=sampler.drop_last,
