@@ -64,6 +64,7 @@ import inspect
 import io
 import json
 import math
+import os
 import shutil
 import signal
 import subprocess
@@ -74,7 +75,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from i2d_common.atomic import atomic_write
+from i2d_common.atomic import atomic_write, remove_stale_temps
 from i2d_common.graceful_stop import GracefulStop, entry_point
 from i2d_common.tensorboard_events import add_scalars, open_writer
 from i2d_policy.train_dpa import TrainConfig
@@ -651,6 +652,8 @@ class Run:
                           'policy': '', 'stages': {}, 'partial': {}, 'history': [], 'started': time.time()}
         for d in (self.bags, self.logs):
             d.mkdir(parents=True, exist_ok=True)
+        for d in (self.dir, self.dir / 'policies', self.dir / 'world_models'):
+            remove_stale_temps(d)   # what writes a SIGKILL cut short left (the trainers clean their own folders)
         _write_json(self.dir / CONFIG_NAME, cfg.to_dict())
         self.t0 = time.monotonic()
 
@@ -833,15 +836,69 @@ def drive_command(run: Run, it: int, scenario: str, bag: Path, run_dir: Path, qu
             '--connect-timeout', str(c.connect_timeout), '--quiet', '--no-plot']
 
 
-def _run_drive(cmd: list[str], log_path: Path, stop_request: Any) -> int:
+DRIVE_PID_NAME = 'drive.pid'
+"""In a collection call's folder while its drive runs: {'pid', 'start'} (its /proc start time)."""
+
+
+def _process_start(pid: int) -> str | None:
+    """The start time of a running process (/proc/<pid>/stat, clock ticks since boot); None if it is
+    not running (or a zombie)."""
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return None if fields[0] in ('Z', 'X') else fields[19]
+
+
+def _stop_leftover_drive(pid_file: Path, grace: float = 60.0) -> int | None:
+    """Stop the drive an earlier session of this run started and left running (train_i2d was killed
+    with SIGKILL, drive and its nodes were not): one SIGINT to its process group (drive stops its
+    nodes and closes its bag, as on a stop request), after ``grace`` s SIGKILL to it and to the
+    sessions of its nodes. The pid file's start time guards against a pid reused since.
+    -> the pid stopped, or None when no such drive runs."""
+    try:
+        rec = json.loads(pid_file.read_text())
+        pid, start = int(rec['pid']), str(rec['start'])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if _process_start(pid) != start:
+        return None
+    nodes = [int(p.parent.name) for p in Path('/proc').glob('[0-9]*/stat')   # its children: the nodes
+             if _parent_pid(p) == pid]
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(pid, signal.SIGINT)
+    deadline = time.monotonic() + grace
+    while _process_start(pid) == start and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if _process_start(pid) == start:
+        for group in [pid, *nodes]:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(group, signal.SIGKILL)
+        while _process_start(pid) == start and time.monotonic() < deadline + 10:
+            time.sleep(0.1)
+    return pid
+
+
+def _parent_pid(stat: Path) -> int | None:
+    try:
+        return int(stat.read_text().rsplit(')', 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _run_drive(cmd: list[str], log_path: Path, stop_request: Any, pid_file: Path | None = None) -> int:
     """Run drive in its own session (a terminal's Ctrl-C reaches train_i2d only); a stop request
-    is passed on as one SIGINT (drive then stops its nodes and closes the bag). -> exit code."""
+    is passed on as one SIGINT (drive then stops its nodes and closes the bag). ``pid_file``: where
+    its pid is kept while it runs (a resumed run stops a drive left running: _stop_leftover_drive).
+    -> exit code."""
     from i2d_common.dds import ros_environment
 
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, 'w') as log:
         proc = subprocess.Popen(cmd, env=ros_environment(), stdout=log, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True)
+        if pid_file is not None:
+            _write_json(pid_file, {'pid': proc.pid, 'start': _process_start(proc.pid)})
         try:
             interrupted = False
             while proc.poll() is None:
@@ -858,6 +915,8 @@ def _run_drive(cmd: list[str], log_path: Path, stop_request: Any) -> int:
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()
+            if pid_file is not None:
+                pid_file.unlink(missing_ok=True)
 
 
 def collect_experience(run: Run, it: int, stop_request: Any) -> dict[str, Any]:
@@ -880,6 +939,15 @@ def collect_experience(run: Run, it: int, stop_request: Any) -> dict[str, Any]:
     shift = (it - 1) % len(scenarios)
     order = scenarios[shift:] + scenarios[:shift]
     t0 = time.monotonic()
+    for scenario in order:   # what a call that did not finish left (a killed run): gone before anything is driven
+        if not any(c['scenario'] == scenario for c in calls):
+            name = f'{run.iteration_name(it)}_{scenario}'
+            bag, call_dir = run.bags / name, run.dir / 'collect' / name
+            pid = _stop_leftover_drive(call_dir / DRIVE_PID_NAME)
+            if pid is not None:
+                run.note(f'[train_i2d] stopped drive (pid {pid}) that an earlier session left running ({scenario})')
+            for stale in (bag, Path(f'{bag}.partial'), call_dir):   # its bag, half-recorded bag, logs: redone
+                shutil.rmtree(stale, ignore_errors=True)
     for j, scenario in enumerate(order):
         if any(c['scenario'] == scenario for c in calls):
             continue
@@ -889,12 +957,10 @@ def collect_experience(run: Run, it: int, stop_request: Any) -> dict[str, Any]:
             break
         name = f'{run.iteration_name(it)}_{scenario}'
         bag, call_dir = run.bags / name, run.dir / 'collect' / name
-        for stale in (bag, Path(f'{bag}.partial'), call_dir):   # a call that did not finish: redo it
-            shutil.rmtree(stale, ignore_errors=True)
         seeds = [episode_schedule(cfg.run.seed, COLLECT_RANK, it, k, 1, 'train')[1] for k in range(share)]
         t_call = time.monotonic()
         code = _run_drive(drive_command(run, it, scenario, bag, call_dir, share, seeds), call_dir / 'drive.log',
-                          stop_request)
+                          stop_request, call_dir / DRIVE_PID_NAME)
         stop = stop_request is not None and stop_request.requested
         if code != 0 and stop:
             raise StageStopped(f'drive stopped ({scenario})')
@@ -977,6 +1043,9 @@ def train_world_model_stage(run: Run, it: int, stop_request: Any) -> dict[str, A
     have = world_model_step(run)
     t0 = time.monotonic()
     if have < target:
+        if have == 0:   # a fresh start: python's and numpy's global RNGs, which train_world_model saves and
+            _seed_global_rngs(run.cfg.run.seed)   # restores but does not seed, start from the run's seed, not
+                                                  # from what this process did before (collected or not)
         with open(run.stage_log(it, 'world_model'), 'a') as log, contextlib.redirect_stdout(log):
             _run_world_model_trainer(world_model_args(run, target, resume=have > 0), stop_request)
         have = world_model_step(run)
@@ -989,13 +1058,22 @@ def train_world_model_stage(run: Run, it: int, stop_request: Any) -> dict[str, A
     model = run.world_model_dir / 'model.pt'
     snapshot = run.path(f'world_models/wm_{run.iteration_name(it)}.pt')
     snapshot.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(model, snapshot)
+    atomic_write(snapshot, lambda f: f.write(model.read_bytes()))   # never a half-copied snapshot
     _prune(snapshot.parent, 'wm_i', run.cfg.run.keep_every, it)
     rows = _read_csv(run.world_model_dir / 'log.csv')
     losses = [float(r['loss']) for r in rows if r.get('loss') not in (None, '') and int(r['step']) > before]
     data = _read_json(run.world_model_dir / 'data.json')
     return {'steps': have, 'trained_steps': have - before, 'seconds': seconds, 'model': run.rel(snapshot),
             'loss': losses[-1] if losses else float('nan'), 'train_clips': data.get('train_clips', 0)}
+
+
+def _seed_global_rngs(seed: int) -> None:
+    import random
+
+    import numpy as np
+
+    random.seed(seed)
+    np.random.seed(seed)
 
 
 def _read_csv(path: Path) -> list[dict[str, str]]:
@@ -1241,6 +1319,31 @@ def _summary_line(run: Run, stage: str, rec: dict[str, Any]) -> str:
             f"({rec['episodes']} episodes, {rate:5.1f} policy steps/s) in {dur}")
 
 
+def replay_records(run: Run) -> None:
+    """A resumed run's tb/: the records at the latest online step are written again after a
+    SessionLog.START there, which makes TensorBoard drop what earlier sessions logged at that step
+    and later. A session killed (SIGKILL) between recording a stage in state.json and flushing its
+    scalars lost them, one killed inside a collection call that is redone logged nothing past its
+    last record: either way tb/ then holds every recorded stage once."""
+    if run.tb is None:
+        return
+    from i2d_common.tensorboard_events import purge_from
+
+    online, at = 0, []
+    for h in run.state['history']:
+        online += int(h['collect']['online_steps'])
+        at.append((online, h))
+    if run.done('collect'):
+        at.append((run.state['online_steps'], run.state['stages']))
+    step = int(run.state['online_steps'])
+    purge_from(run.tb, step)
+    for online, records in at:
+        if online == step:
+            for stage in STAGES:
+                if stage in records:
+                    add_scalars(run.tb, records[stage], step, prefix=f'{stage}/')
+
+
 STAGE_TITLES = {'collect': '(1) collect', 'world_model': '(2) world model', 'policy': '(3) policy',
                 'evaluate': '(4) evaluate'}
 STAGE_LOGGED = ('world_model', 'policy', 'evaluate')
@@ -1286,6 +1389,8 @@ def train_i2d(cfg: I2DConfig, stop_request: Any = None, resume: bool = False,
     cfg.check()
     run = Run(cfg, resume, log)                      # B, the run folder, what is already done
     run.tb = open_writer(run.dir, cfg.run.tensorboard, '--run.tensorboard false', error=TrainI2DError)
+    if resume:
+        replay_records(run)
     initial_policy(run)                               # "Initialize: randomly initialized policy"
     run.say(f'[train_i2d] {"resumed" if resume else "started"} {run.dir}: iteration {run.iteration}, '
             f'{run.state["online_steps"]}/{cfg.budget.total_online} online steps'
