@@ -21,3 +21,17 @@ def test_report_has_every_variant_and_node(tmp_path, capsys):
         assert f'| `{name}` |' in text, name
     assert 'Through ROS' in text and '| `traced_enc1` | **' in text and '| `traced_enc2` | **' in text
     assert '1/2 in the state encoder' in text and '0.01 s between requests' in text
+    # which path ran: torch's SIMD level, the precision, and what each node process reported
+    assert f'torch CPU capability {torch.backends.cpu.get_cpu_capability()}, precision fp32' in text
+    assert '- node `traced_enc1`: ' in text and ', traced, cpu,' in text
+
+
+def test_native_variant_reports_the_path_it_ran(tmp_path):
+    torch.manual_seed(0)
+    ckpt = DiffusionPolicyActor(tiny_dpa_config(n_steps=5)).save(tmp_path / 'tiny.pt')
+    out = tmp_path / 'report.md'
+    assert B.main(['--checkpoint', str(ckpt), '--plans', '2', '--paths', 'unrolled', 'native',
+                   '--encoder-threads', '1', '--out', str(out)]) == 0
+    text = out.read_text()
+    assert '| `unrolled` |' in text and '| `native` |' in text   # not '(ran unrolled)': cc is here
+    assert 'native kernel AVX2+FMA' in text or 'native kernel scalar' in text

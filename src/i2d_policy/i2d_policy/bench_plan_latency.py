@@ -1,8 +1,14 @@
 """Plan latency of the DPA: camera frame in -> nav_msgs/Path out, p50 / p99, with a breakdown.
 
     python -m i2d_policy.bench_plan_latency [--plans 200] [--ros] [--checkpoint C] \\
-        [--paths eager traced_unet traced unrolled] [--threads 1] [--compile] \\
+        [--paths eager traced_unet traced unrolled native] [--threads 1] [--compile] \\
         [--out docs/benchmarks/dpa_latency.md]
+
+It prints the path it ran: the CPU (``i2d_common.device.cpu_model``), torch's SIMD kernels
+(``torch.backends.cpu.get_cpu_capability()``: AVX512 / AVX2 / DEFAULT), the precision (fp32: the
+DPA has no reduced-precision path), the native kernel's build (AVX2+FMA or scalar) and, per
+variant and node, the fast path that really ran ('native' falls back to 'unrolled' where it cannot
+be built).
 
 In-core (no ROS transport): for every variant the same frames go through exactly what the node
 does per plan: ``image_to_numpy`` (decode), ``FrameContext.push`` (one backbone pass), the
@@ -46,6 +52,7 @@ from .dpa import DiffusionPolicyActor
 from .dpa_policy_node import FAST_PATHS, DPAPlanner, DPAPlannerConfig, build_actor, plan_to_path, plan_seed
 
 STAGES = ('decode', 'push', 'state', 'sample', 'convert')
+PATH_CHOICES = FAST_PATHS + tuple(f'{p}_nchw' for p in FAST_PATHS if p != 'eager')
 
 
 def loadavg() -> str:
@@ -79,6 +86,12 @@ class CompiledEpsNet:
         return self.forward_with_film(x, self.film(t, cond))
 
 
+def _split_path(name: str) -> tuple[str, bool]:
+    """'<path>_nchw' -> (path, True): that fast path with the NCHW backbone (channels_last off, the
+    planner before 2026-12-17); '<path>' -> (path, False)."""
+    return (name[:-5], True) if name.endswith('_nchw') else (name, False)
+
+
 def _enc_label(n: int) -> str:
     """encoder_threads in a variant / node-namespace name: 'auto' for -1 (a ROS name has no '-')."""
     return 'auto' if n < 0 else str(n)
@@ -91,6 +104,8 @@ class Variant:
     def __init__(self, name: str, planner: DPAPlanner | None = None, naive_actor: Any = None,
                  threads: int = 0) -> None:
         self.name, self.planner, self.naive, self.threads = name, planner, naive_actor, threads
+        if planner is not None and planner.fast_path != planner.cfg.fast_path:
+            self.name = f'{name} (ran {planner.fast_path})'
         self.times: dict[str, list[float]] = {s: [] for s in STAGES + ('total',)}
         self._frames: list[torch.Tensor] = []
 
@@ -140,16 +155,17 @@ def in_core(args, log: Callable[[str], None]) -> tuple[list[Variant], dict[str, 
                 if enc == args.encoder_threads[0]:  # predict_action: one thread count throughout
                     variants.append(Variant('naive', naive_actor=actor, threads=args.threads))
                 continue
-            cfg = DPAPlannerConfig(fast_path='traced' if name == 'compiled' else name, threads=args.threads,
-                                   encoder_threads=enc, warmup=3)
+            path, nchw = _split_path(name)
+            cfg = DPAPlannerConfig(fast_path='traced' if path == 'compiled' else path, threads=args.threads,
+                                   encoder_threads=enc, warmup=3, channels_last=not nchw)
             t0 = time.perf_counter()
-            if name == 'compiled':
+            if path == 'compiled':
                 planner = DPAPlanner(cfg, actor=actor, eps_net=CompiledEpsNet(actor.unet))
                 info['setup_s'][label] = time.perf_counter() - t0
             else:
                 planner = DPAPlanner(cfg, actor=actor)
                 info['setup_s'][label] = planner.setup_seconds
-            log(f'  {label}: set up in {info["setup_s"][label]:.1f} s')
+            log(f'  {label}: set up in {info["setup_s"][label]:.1f} s; ' + planner.describe())
             variants.append(Variant(label, planner=planner, threads=args.threads))
     if args.diffuser_unet:
         from .dpa import DPAConfig, DiffusionPolicyActor
@@ -184,11 +200,12 @@ def in_core(args, log: Callable[[str], None]) -> tuple[list[Variant], dict[str, 
 
 def core_table(variants: list[Variant], ref: str) -> list[str]:
     ref_p50 = next((percentiles(v.times['total'])[0] for v in variants if v.name == ref), None)
-    rows = ['| variant | total p50 | total p99 | mean | vs ' + ref + ' (p50) | decode | backbone push '
+    rows = ['| variant | total p50 | total min | total p99 | mean | vs ' + ref + ' (p50) | decode | backbone push '
             '| transformer+MLP | sampler (K steps) | convert to Path |',
-            '|---|---|---|---|---|---|---|---|---|---|']
+            '|---|---|---|---|---|---|---|---|---|---|---|']
     for v in variants:
         p50, p99, mean = percentiles(v.times['total'])
+        low = min(v.times['total'])
         stage = {s: percentiles(v.times[s]) for s in STAGES}
         ratio = f'{p50 / ref_p50:.2f}x' if ref_p50 else ''
         cells = ' | '.join(f'{stage[s][0]:.2f} / {stage[s][1]:.2f}' for s in STAGES)
@@ -196,7 +213,7 @@ def core_table(variants: list[Variant], ref: str) -> list[str]:
             cells = (f'{stage["decode"][0]:.2f} / {stage["decode"][1]:.2f} | (in sampler column) | '
                      f'(in sampler column) | {stage["sample"][0]:.2f} / {stage["sample"][1]:.2f} | '
                      f'{stage["convert"][0]:.2f} / {stage["convert"][1]:.2f}')
-        rows.append(f'| `{v.name}` | **{p50:.1f}** | {p99:.1f} | {mean:.1f} | {ratio} | {cells} |')
+        rows.append(f'| `{v.name}` | **{p50:.1f}** | {low:.1f} | {p99:.1f} | {mean:.1f} | {ratio} | {cells} |')
     return rows
 
 
@@ -222,8 +239,10 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
     log_dir.mkdir(parents=True, exist_ok=True)
     for path, enc in [(p, e) for p in args.ros_paths for e in args.encoder_threads]:
         name = path if len(args.encoder_threads) == 1 else f'{path}_enc{_enc_label(enc)}'
+        fast_path, nchw = _split_path(path)
         cmd = [sys.executable, '-m', 'i2d_policy.dpa_policy_node', '--ros-args', '-r', f'__ns:=/{name}',
-               '-p', f'fast_path:={path}', '-p', f'threads:={args.threads}', '-p', f'encoder_threads:={enc}',
+               '-p', f'fast_path:={fast_path}', '-p', f'channels_last:={str(not nchw).lower()}',
+               '-p', f'threads:={args.threads}', '-p', f'encoder_threads:={enc}',
                '-p', f'denoising_steps:={args.steps}', '-p', 'device:=cpu']
         cmd += ['-p', f'checkpoint:={args.checkpoint}'] if args.checkpoint else ['-p', 'allow_random_init:=true']
         logs[name] = open(log_dir / f'dpa_policy_{name}.log', 'wb')
@@ -300,10 +319,32 @@ def through_ros(args, log: Callable[[str], None]) -> tuple[dict[str, list[float]
             except subprocess.TimeoutExpired:
                 p.kill()
             logs[n].close()
+    info['ready'] = {n: _ready_line(log_dir / f'dpa_policy_{n}.log') for n in procs}
     return times, info
 
 
+def _ready_line(path: Path) -> str:
+    """What a node process said it runs (its 'dpa_policy ready' log line), for the report."""
+    try:
+        for line in path.read_text(errors='replace').splitlines():
+            if 'dpa_policy ready' in line:
+                return line.split('dpa_policy ready', 1)[1].strip()
+    except OSError:
+        pass
+    return '(no ready line in its log)'
+
+
 # ------------------------------------------------------------------------------ report
+def simd_path() -> str:
+    """What ran: torch's kernel level, the precision, the native kernel's build (where built)."""
+    from .native_sampler import LIB_INFO
+
+    native = (f'native kernel {LIB_INFO["simd"]} (`{LIB_INFO["flags"]}`)' if LIB_INFO
+              else 'native kernel not built')
+    return (f'torch CPU capability {torch.backends.cpu.get_cpu_capability()}, precision fp32 '
+            f'(the DPA has no reduced-precision path), {native}')
+
+
 def machine() -> list[str]:
     from i2d_common.device import cpu_model
 
@@ -313,7 +354,8 @@ def machine() -> list[str]:
     except (OSError, subprocess.SubprocessError):
         uname = ' '.join(platform.uname())
     return [f'- `uname -a`: `{uname}`', f'- `nproc`: {os.cpu_count()} ({cpu})',
-            f'- torch {torch.__version__}, Python {platform.python_version()}']
+            f'- torch {torch.__version__}, Python {platform.python_version()}',
+            f'- path: {simd_path()}']
 
 
 @entry_point('bench_plan_latency')
@@ -327,15 +369,16 @@ def main(argv: list[str] | None = None) -> int:
                     help='torch threads of the state encoder (DPAPlannerConfig.encoder_threads, -1 = auto); '
                          'several values: each variant and node once per value, named <path>_enc<n|auto>')
     ap.add_argument('--checkpoint', default='', help='a DPA checkpoint (default: random-init paper-size actor)')
-    ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled'],
-                    choices=('naive', 'compiled') + FAST_PATHS, help='in-core variants')
+    ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled', 'native'],
+                    choices=('naive', 'compiled') + PATH_CHOICES,
+                    help="in-core variants; '<path>_nchw': that path with the NCHW backbone (channels_last off)")
     ap.add_argument('--compile', action='store_true', help="add the 'compiled' variant (torch.compile)")
     ap.add_argument('--diffuser-unet', action='store_true',
                     help="add 'traced_diffuser_unet': U-Net with 2 blocks per level and 2 middle blocks")
     ap.add_argument('--thread-variants', type=int, nargs='*', default=[],
                     help="add 'traced_<n>threads' variants run with n torch threads")
     ap.add_argument('--ros', action='store_true', help='also measure through ROS (node processes)')
-    ap.add_argument('--ros-paths', nargs='+', default=['eager', 'traced'], choices=FAST_PATHS,
+    ap.add_argument('--ros-paths', nargs='+', default=['unrolled', 'native'], choices=PATH_CHOICES,
                     help='fast_path of each node process')
     ap.add_argument('--ros-gap', type=float, default=0.0,
                     help='seconds between a plan received and the next request (0 = back to back)')
@@ -363,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
              'Milliseconds; stage cells are p50 / p99.', ''] + core_table(variants, ref)
     lines += ['', 'Set-up time per variant (tracing, warm-up): '
               + ', '.join(f'`{k}` {v:.1f} s' for k, v in info['setup_s'].items()) + '.']
+    lines += ['', f'Path: {simd_path()}.']
     for line in lines:
         log(line)
     ros_lines: list[str] = []
@@ -374,10 +418,12 @@ def main(argv: list[str] | None = None) -> int:
                      f'node process (after {args.ros_warmup} untimed), alternating, {args.ros_gap:g} s between '
                      f'requests; '
                      f'load before {rinfo["load_before"]}, after {rinfo["load_after"]}.', '',
-                     f'| node fast_path | p50 | p99 | mean | vs {ref_name} (p50) |', '|---|---|---|---|---|']
+                     f'| node fast_path | p50 | min | p99 | mean | vs {ref_name} (p50) |', '|---|---|---|---|---|---|']
         for name, t in times.items():
             p50, p99, mean = percentiles(t)
-            ros_lines.append(f'| `{name}` | **{p50:.1f}** | {p99:.1f} | {mean:.1f} | {p50 / ref_p50:.2f}x |')
+            ros_lines.append(f'| `{name}` | **{p50:.1f}** | {min(t):.1f} | {p99:.1f} | {mean:.1f} | '
+                             f'{p50 / ref_p50:.2f}x |')
+        ros_lines += [''] + [f'- node `{n}`: {d}' for n, d in rinfo['ready'].items()]
         for line in [''] + ros_lines:
             log(line)
     if args.out is not None:

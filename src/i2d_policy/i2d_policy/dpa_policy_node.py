@@ -47,6 +47,7 @@ benchmark and ``multimodality`` too) above the thin node (:class:`DPAPolicyNode`
 from __future__ import annotations
 
 import contextlib
+import copy
 import os
 import dataclasses
 import time
@@ -138,6 +139,10 @@ class DPAPlannerConfig:
     for each other, up to 1 s per pass measured), the planner falls back to ``threads`` for good.
     0 = the same as ``threads``; N > 0 = N, fixed.
     The encoder's output was bitwise the same with one and two threads here (20 frames, paper size)."""
+    channels_last: bool = True
+    """CPU, traced paths: trace the backbone on a channels-last copy of itself (NHWC; the same maths,
+    ~20 % faster for EfficientNet-B0 at 64x64 on the AMD EPYC of docs/benchmarks/dpa_latency.md);
+    False = NCHW, as before 2026-12-17."""
     warmup: int = 2
     """Dummy plans run at start, so the first real plan does not pay the graphs' first runs."""
     random_init_seed: int = 0
@@ -258,14 +263,25 @@ def _tracing():
 
 
 class _FrameTokens(nn.Module):
-    """encoder.encode_frames for one stream: (1, 1, 3, H, W) uint8 -> (1, 1, d_model)."""
+    """encoder.encode_frames for one stream: (1, 1, 3, H, W) uint8 -> (1, 1, d_model).
 
-    def __init__(self, encoder: StateEncoder) -> None:
+    With ``channels_last`` the backbone runs on a channels-last copy of itself (NHWC: oneDNN's
+    convolutions without a layout reorder around each depthwise one; EfficientNet-B0 at 64x64
+    ~20 % faster on the AMD EPYC of docs/benchmarks/dpa_latency.md, the same maths)."""
+
+    def __init__(self, encoder: StateEncoder, channels_last: bool = False) -> None:
         super().__init__()
         self.encoder = encoder
+        self.backbone = (copy.deepcopy(encoder.backbone).to(memory_format=torch.channels_last)
+                         if channels_last else None)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.encoder.encode_frames(frames)
+        if self.backbone is None:
+            return self.encoder.encode_frames(frames)
+        b, t = frames.shape[:2]   # encode_frames with the channels-last backbone (shapes: traced)
+        x = self.encoder.normalise(frames.reshape(b * t, *frames.shape[2:]))
+        feats = self.backbone(x.contiguous(memory_format=torch.channels_last))
+        return self.encoder.to_token(feats).view(b, t, -1)
 
 
 class _StateHead(nn.Module):
@@ -287,15 +303,15 @@ class TracedEncoder:
     Weights are baked in: re-trace after an update.
     """
 
-    def __init__(self, encoder: StateEncoder, device: torch.device) -> None:
+    def __init__(self, encoder: StateEncoder, device: torch.device, channels_last: bool = True) -> None:
         self.encoder = encoder
         self.cfg = encoder.cfg
         h, w = encoder.cfg.image_size
         frame = torch.randint(0, 256, (1, 1, 3, h, w), dtype=torch.uint8, device=device)
         tokens = torch.randn(1, encoder.cfg.n_frames, encoder.cfg.d_model, device=device)
         with _tracing():
-            self._tokens = torch.jit.freeze(torch.jit.trace(_FrameTokens(encoder).eval(), (frame,),
-                                                            check_trace=False))
+            self._tokens = torch.jit.freeze(torch.jit.trace(
+                _FrameTokens(encoder, channels_last=channels_last and device.type == 'cpu').eval(), (frame,), check_trace=False))
             self._state = torch.jit.freeze(torch.jit.trace(_StateHead(encoder).eval(), (tokens,),
                                                            check_trace=False))
         self.check_frame, self.check_tokens = frame, tokens
@@ -430,7 +446,7 @@ class DPAPlanner:
     # -------------------------------------------------------------- set-up
     def _checked_encoder(self) -> Any:
         try:
-            traced = TracedEncoder(self.actor.encoder, self.device)
+            traced = TracedEncoder(self.actor.encoder, self.device, self.cfg.channels_last)
             err = traced.max_error()
         except Exception as exc:  # noqa: BLE001 - any tracing failure falls back to eager
             self._log(f'tracing the encoder failed ({type(exc).__name__}: {exc}); running it eager')
@@ -683,6 +699,8 @@ PARAMS = (
               'spacing of the context frames (the policy step)', (0.01, 60.0)),
     ParamSpec('fast_path', f'inference path, one of {FAST_PATHS} (docs/benchmarks/dpa_latency.md)', read_only=True),
     ParamSpec('threads', "torch intra-op threads of the sampler; 0 = torch's default", (0, 64), True),
+    ParamSpec('channels_last', 'CPU, traced paths: run the backbone channels-last (NHWC; the same maths, '
+              'faster on oneDNN); false = NCHW', read_only=True),
     ParamSpec('encoder_threads', 'torch intra-op threads of the state encoder (at most the cores); '
               "-1 = auto (2 if faster at start, back to 'threads' when the cores get busy), 0 = as 'threads'",
               (-1, 64), True),
@@ -693,6 +711,7 @@ DEFAULTS: dict[str, Any] = {
     'image_width': 0, 'image_height': 0, 'seed': 0, 'device': 'auto', 'eta': -1.0,
     'replan_mode': 'status', 'replan_period': 0.5, 'fast_path': DPAPlannerConfig.fast_path,
     'threads': DPAPlannerConfig.threads, 'encoder_threads': DPAPlannerConfig.encoder_threads,
+    'channels_last': DPAPlannerConfig.channels_last,
 }
 
 
@@ -718,7 +737,7 @@ class DPAPolicyNode(Node):
             denoising_steps=int(p['denoising_steps']), context_length=int(p['context_length']),
             image_size=(int(p['image_height']), int(p['image_width'])), seed=self.seed,
             device=p['device'], eta=float(p['eta']), fast_path=p['fast_path'], threads=int(p['threads']),
-            encoder_threads=int(p['encoder_threads']))
+            encoder_threads=int(p['encoder_threads']), channels_last=bool(p['channels_last']))
         t0 = time.perf_counter()
         self.planner = DPAPlanner(cfg, log=lambda m: self.get_logger().warning(m))
         if cfg.denoising_steps and cfg.denoising_steps != self.planner.actor.cfg.diffusion.n_steps:
