@@ -497,13 +497,22 @@ def test_train_i2d_resume_rewrites_the_records_a_killed_session_lost_or_logged_t
     assert scalars['policy/ppo_iterations'] == [(34, 2.0)]
 
 
-def test_train_i2d_stops_a_drive_an_earlier_session_left_running(tmp_path):
-    """train_i2d killed alone (SIGKILL to its pid, as the OOM killer does) leaves its drive running;
-    the resumed collection stops it (one SIGINT: drive stops its nodes and closes its bag) before it
-    removes the call's files and drives it again. A pid file whose process is gone, or whose pid
-    now belongs to another process, stops nothing."""
+def test_train_i2d_stops_a_drive_an_earlier_session_left_running(tmp_path, monkeypatch):
+    """train_i2d killed alone (SIGKILL to its pid, as the OOM killer does) leaves its drive running.
+    The resumed collection stops it (one SIGINT: drive stops its nodes and closes its bag), then
+    removes what the call left (its bag, .partial bag, logs) and drives the call again. A pid file
+    whose pid now belongs to another process stops nothing. (A stand-in for drive: a process in its
+    own session that exits 130 on SIGINT; the new call's drive stood in for by its outputs.)"""
     from i2d_bringup import train_i2d as T
 
+    cfg = T.tiny()
+    cfg.run.out_dir = str(tmp_path / 'run')
+    run = T.Run(cfg, resume=False, log=lambda line: None)
+    name = 'i0001_test_straight'
+    bag, call_dir = run.bags / name, run.dir / 'collect' / name
+    for folder in (bag, run.bags / f'{name}.partial', call_dir):
+        folder.mkdir(parents=True)
+    (bag / 'metadata.yaml').write_text('the leftover drive closed its bag\n')
     marker = tmp_path / 'got'
     child = (f"import signal, sys, time\n"
              f"def h(s, f):\n    open({str(marker)!r}, 'a').write('SIGINT\\n'); sys.exit(130)\n"
@@ -511,12 +520,25 @@ def test_train_i2d_stops_a_drive_an_earlier_session_left_running(tmp_path):
     drive = subprocess.Popen([sys.executable, '-c', child], stdout=subprocess.PIPE, text=True, start_new_session=True)
     try:
         assert drive.stdout.readline() == 'ready\n'
-        pid_file = tmp_path / T.DRIVE_PID_NAME
+        pid_file = call_dir / T.DRIVE_PID_NAME
         pid_file.write_text(json.dumps({'pid': drive.pid, 'start': 'not its start time'}))
         assert T._stop_leftover_drive(pid_file) is None and drive.poll() is None   # a reused pid: left alone
         pid_file.write_text(json.dumps({'pid': drive.pid, 'start': T._process_start(drive.pid)}))
-        assert T._stop_leftover_drive(pid_file) == drive.pid
-        assert drive.wait(timeout=10) == 130 and marker.read_text() == 'SIGINT\n'
+        calls = []
+
+        def redo(cmd, log_path, stop_request, pid_file=None):
+            assert drive.poll() == 130 and marker.read_text() == 'SIGINT\n', 'the leftover drive still runs'
+            assert not bag.exists() and not (run.bags / f'{name}.partial').exists(), 'its bag is still there'
+            calls.append(cmd)
+            call_dir.mkdir(parents=True)
+            (call_dir / 'metrics.json').write_text(json.dumps({'episodes': [
+                {'steps': 301, 'episode_return': 1.0, 'route_completion': 0.5, 'success': False}]}))
+            bag.mkdir()
+            (bag / 'metadata.yaml').write_text('the new bag\n')
+            return 0
+        monkeypatch.setattr(T, '_run_drive', redo)
+        rec = T.collect_experience(run, 1, None)
+        assert len(calls) == 1 and rec['online_steps'] == 31 and rec['calls'][0]['bag'] == f'bags/{name}'
         assert T._stop_leftover_drive(pid_file) is None   # gone
     finally:
         if drive.poll() is None:
