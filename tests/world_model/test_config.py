@@ -47,7 +47,7 @@ def test_from_dict_names_unknown_and_missing_keys():
 @pytest.mark.parametrize('make, match', [
     (lambda: C.VideoUNetConfig(channels=(30, 64), norm_groups=8), 'norm_groups'),
     (lambda: dataclasses.replace(C.default(), image_height=60), 'divisible'),
-    (lambda: dataclasses.replace(C.default(), space='latent'), 'pixel'),
+    (lambda: dataclasses.replace(C.default(), space='voxel'), "'pixel' or 'latent'"),
     (lambda: C.EDMConfig(sampler='ddim'), 'sampler'),
     (lambda: C.EDMConfig(sigma_min=5.0, sigma_max=1.0), 'sigma_min'),
     (lambda: dataclasses.replace(C.default(), horizon=0), 'horizon'),

@@ -254,3 +254,41 @@ def test_imagination_policy_env_with_the_latent_model_follows_the_protocol(conte
         assert torch.equal(te, want[2]) and torch.equal(tr, want[3])
     for i in range(3):   # the latent window is the one of the frames the episode started from (or imagined)
         assert env._imagination.latents[i].shape == (6, *model.config.latent_shape)
+
+
+def test_train_world_model_latent_needs_an_autoencoder_trains_and_resumes(bag, tmp_path, capsys):
+    from i2d_world_model import train_world_model as T
+    cfg = C.tiny_latent().latent
+    ae, _ = train_autoencoder(frames_of(4, 4).flatten(0, 1), cfg, minutes=0, steps=5, batch=4, log=lambda s: None)
+    save_autoencoder(tmp_path / 'ae.pt', ae)
+    common = ['--bags', str(bag), '--preset', 'tiny_latent', '--model', 'latent', '--trajectory', 'plan',
+              '--batch-size', '2', '--log-every', '1', '--eval-every', '3', '--ckpt-every', '3', '--val-batches', '1',
+              '--device', 'cpu', '--no-tensorboard']
+    with pytest.raises(SystemExit, match='needs --autoencoder'):
+        T.main(common + ['--out', str(tmp_path / 'none'), '--steps', '1'])
+    with pytest.raises(SystemExit):
+        T.main(['--bags', str(bag), '--preset', 'tiny', '--model', 'latent', '--out', str(tmp_path / 'x')])
+    out = tmp_path / 'run'
+    assert T.main(common + ['--out', str(out), '--steps', '3', '--autoencoder', str(tmp_path / 'ae.pt')]) == 0
+    model = load_any(out / 'model.pt')
+    assert isinstance(model, LatentWorldModel) and model.checkpoint_extra['step'] == 3
+    assert all(torch.equal(v, model.autoencoder.state_dict()[k]) for k, v in ae.state_dict().items())   # frozen
+    assert T.main(common + ['--out', str(out), '--steps', '5', '--resume']) == 0
+    assert load_any(out / 'model.pt').checkpoint_extra['step'] == 5
+    assert 'latents of the recorded frames encoded' in capsys.readouterr().out
+
+
+def test_bench_imagination_reports_both_sides_in_one_run(bag, tmp_path):
+    from i2d_world_model import bench_imagination as B
+    model = tiny()
+    model.save(tmp_path / 'latent.pt')
+    out = tmp_path / 'report.md'
+    assert B.main(['--models', f'latent={tmp_path / "latent.pt"}', 'pixel=preset:tiny', '--contexts', str(bag),
+                   '--batches', '1', '2', '--steps', '1', '--rounds', '2', '--scenarios', 'test_traffic',
+                   '--parts', '--part-repeats', '1', '--out', str(out)]) == 0
+    text = out.read_text()
+    assert '| batch (sub-envs) | simulator | latent | pixel |' in text
+    rows = [r for r in text.splitlines() if r.startswith('| 1 |') or r.startswith('| 2 |')]
+    assert len(rows) == 2 and all(r.count('x |') == 2 for r in rows)
+    assert 'denoiser call (1 latent frame)' in text and 'denoiser call (15 frames)' in text
+    assert '/proc/loadavg' in text

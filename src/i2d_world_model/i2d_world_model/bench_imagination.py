@@ -80,6 +80,66 @@ def measure(envs: dict, batch: int, steps: int, rounds: int, context_length: int
     return rates
 
 
+def part_timings(models, batches, repeats: int = 5) -> list[str]:
+    """Where an imagined policy step's time goes: per model and batch, the median / min ms per sample
+    of its parts at stride 1, timed in turn (alternating, `repeats` rounds). DiffDreamer: one denoiser
+    call on the P+1+H frame clip (x sampler steps per imagine), the plan-warp guide, the heads on the
+    clip. Latent model: one denoiser call on one latent frame (x sampler steps), the latent warp
+    guide, the heads on the latents, the decode of the kept frame, and (only at an episode's start)
+    encoding the P+1 context frames."""
+    from .latent_world_model import LatentWorldModel
+    rows = ['| model | batch | part | ms per sample, median / min | calls per imagined step |', '|---|---|---|---|---|']
+    for b in batches:
+        fns = {}
+        for name, m in models:
+            cfg = m.config
+            g = torch.Generator().manual_seed(0)
+            ctx = torch.randint(0, 256, (b, cfg.context_frames, *cfg.frame_shape), generator=g, dtype=torch.uint8)
+            traj = torch.zeros(b, cfg.horizon, 2)
+            traj[..., 0] = torch.arange(1, cfg.horizon + 1, dtype=torch.float32)
+            steps = cfg.edm.n_sampling_steps
+            if isinstance(m, LatentWorldModel):
+                from .plan_warp import relative_poses
+                from .reward_head import actions_from_trajectory
+                z = m.encode_frames(ctx)
+                x = torch.randn(b, 1, *cfg.latent_shape, generator=g)
+                emb = m.traj_embed(actions_from_trajectory(traj)[:, :1])
+                mot = relative_poses(m.warp.poses(traj))[:, :1] if m.warp is not None else None
+                sig = torch.ones(b, 1)
+                clip = torch.cat([z, x], dim=1)
+                fns[(name, 'denoiser call (1 latent frame)', steps)] = lambda m=m, x=x, sig=sig, z=z, emb=emb, mot=mot: \
+                    m._denoise(x, sig, z, emb, mot)
+                if m.warp is not None:
+                    fns[(name, 'plan-warp guide (latent)', 1)] = lambda m=m, z=z, mot=mot: m.warp.warp(z[:, -1], mot)
+                fns[(name, 'reward + termination heads (latents)', 1)] = lambda m=m, clip=clip, traj=traj: m.heads(clip, traj)
+                fns[(name, 'decode the kept frame', 1)] = lambda m=m, x=x: m.decode_latents(x)
+                fns[(name, 'encode P+1 context frames (episode start only)', 0)] = lambda m=m, ctx=ctx: m.encode_frames(ctx)
+            else:
+                from .world_model import frames_to_float
+                xc = frames_to_float(ctx)
+                emb = m.traj_embed(traj)
+                guide = m.guide(xc[:, -1], traj)
+                fn = m.denoise_fn(xc[:, -1], emb, guide=guide)
+                clip = torch.cat([xc, torch.randn(b, cfg.horizon, *cfg.frame_shape, generator=g)], dim=1)
+                sig = torch.cat([torch.zeros(b, cfg.context_frames), torch.ones(b, cfg.horizon)], dim=1)
+                fns[(name, f'denoiser call ({cfg.clip_frames} frames)', steps)] = lambda fn=fn, clip=clip, sig=sig: fn(clip, sig)
+                if m.warp is not None:
+                    fns[(name, 'plan-warp guide (H frames)', 1)] = lambda m=m, xc=xc, traj=traj: m.guide(xc[:, -1], traj)
+                u8 = torch.cat([ctx, ctx[:, -1:].expand(b, cfg.horizon, *cfg.frame_shape)], dim=1)
+                fns[(name, 'reward + termination heads (frames)', 1)] = lambda m=m, u8=u8, traj=traj: m.heads(u8, traj)
+        ts = {k: [] for k in fns}
+        with torch.no_grad():
+            for r in range(repeats + 1):
+                for k, f in fns.items():
+                    t = time.perf_counter()
+                    f()
+                    if r:
+                        ts[k].append((time.perf_counter() - t) * 1e3 / b)
+        for (name, part, calls), v in ts.items():
+            rows.append(f'| {name} | {b} | {part} | {np.median(v):.2f} / {min(v):.2f} | {calls} |')
+    return rows
+
+
 @entry_point('bench_imagination')
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -93,6 +153,8 @@ def main(argv=None) -> int:
     ap.add_argument('--context-length', type=int, default=3, help="the policy's P (the shipped DPA's: 3)")
     ap.add_argument('--scenarios', nargs='+', default=None, help='simulator scenarios (default: the ten paper ones)')
     ap.add_argument('--out', default='', help='append the report (markdown) to this file')
+    ap.add_argument('--parts', action='store_true', help='also time the parts of each model\'s imagined step')
+    ap.add_argument('--part-repeats', type=int, default=5)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     from i2d_policy.actions import DEFAULT_ACTION_SPACE
@@ -141,6 +203,10 @@ def main(argv=None) -> int:
         sim = float(np.median(r['simulator']))
         lines.append(f'| {b} | ' + ' | '.join(f'{np.median(v):.1f} / {max(v):.1f}' for v in r.values()) + ' | '
                      + ' | '.join(f'{np.median(r[n]) / sim:.2f}x' for n, _ in models) + ' |')
+    if args.parts:
+        lines += ['', 'Where the time goes (the parts of one imagined step, timed in turn; '
+                  f'`/proc/loadavg` now `{_loadavg()}`):', '']
+        lines += part_timings(models, args.batches, args.part_repeats)
     report = '\n'.join(lines) + '\n'
     print(report)
     if args.out:

@@ -6,13 +6,16 @@ checkpoint stores): `to_dict()` gives only ints, floats, strings, bools and list
 class lists in `ADDED_LATER` (fields added after checkpoints were written: absent = the default,
 or the value in `ABSENT_AS` where the older checkpoints had something else than today's default).
 
-Three presets:
+Presets:
 - `tiny()`: 16x16 frames, about 43 k parameters, for the unit tests (seconds); the paper's
   conditioning only (no plan-warp guide).
 - `default()`: 64x64 pixel space, sized for this project's 2-core CPU (module docstring of
   `world_model.py` has the measured numbers), with the plan-warp guide (plan_warp.py; without it
   the trajectory was ignored at this training budget, docs/world_model_training.md).
 - `large()`: a wider full-resolution network for a GPU, with the plan-warp guide.
+- `latent()`: the latent world model (latent_world_model.py): 64 x 64 frames as 8 x 16 x 16
+  latents, one future frame per denoiser call, 1 sampler step: imagination faster than the
+  simulator on this CPU (issue 11); `tiny_latent()` its unit-test size.
 """
 
 from __future__ import annotations

@@ -36,6 +36,9 @@ repeats, cross-checked as process CPU time / 2; medians under load ran 1.1x to 1
   1, and the imagine 1.01x (bf16) / 0.99x (fp32) the time of the same network without it (medians
   of alternating calls, one thread, idle: `python -m i2d_world_model.bench --plan-warp-cost
   [--bf16] --threads 1`; 125.7 / 127.3 ms bf16, 2 steps).
+(Superseded for imagination at stride 1, where only one of the H frames is used: the latent model
+of latent_world_model.py, one latent frame per call, is what makes imagination cheaper than the
+simulator; docs/world_model_training.md. The reasoning of 2026-12-13 follows.)
 Pixel space is within budget, and the ~25 % the latent variant saves does not pay for its costs:
 a second model to train first, its reconstruction error as a ceiling on fidelity
 (at 64x64 a distant car is a few pixels, what f = 4 blurs first), and Vista's high-pass structure
