@@ -50,7 +50,9 @@ resumed (the world model from its ``train_state.pt``, the DPA from its checkpoin
 when a stop is requested) or redone (a collection call that did not finish: its bag is removed).
 Ctrl-C / SIGTERM (:class:`~i2d_common.graceful_stop.GracefulStop`) stops at the next safe point
 (the end of a world-model step or PPO iteration; a running ``drive`` is stopped with SIGINT);
-``--resume`` continues. A second signal stops at once. docs/algorithm1.md has the details.
+``--resume`` continues. A second signal stops at once. Killed with SIGKILL (with or without its
+drive and nodes), a resume continues from the last atomic writes to the uninterrupted run's result
+(tests/common/test_sigkill_resume.py). docs/algorithm1.md has the details.
 """
 from __future__ import annotations
 
