@@ -109,8 +109,8 @@ static inline __m256 mish8(__m256 x) {
 #endif
 
 /* out (L_out, C_out) = bias + conv1d(in (L_in, C_in)); w is (K, C_in, C_out). */
-static void conv(const float *in, float *out, int L_in, int C_in, int C_out, int K, int stride, int pad,
-                 const float *w, const float *b) {
+static void conv(const float *restrict in, float *restrict out, int L_in, int C_in, int C_out, int K,
+                 int stride, int pad, const float *restrict w, const float *restrict b) {
     int L_out = (L_in + 2 * pad - K) / stride + 1;
     for (int lo = 0; lo < L_out; ++lo) {
         float *o = out + (size_t)lo * C_out;
@@ -137,8 +137,8 @@ static void conv(const float *in, float *out, int L_in, int C_in, int C_out, int
 }
 
 /* Transposed conv1d: out (L_out, C_out), w is (K, C_in, C_out); L_out = (L_in-1) s - 2 p + K. */
-static void convt(const float *in, float *out, int L_in, int C_in, int C_out, int K, int stride, int pad,
-                  const float *w, const float *b) {
+static void convt(const float *restrict in, float *restrict out, int L_in, int C_in, int C_out, int K,
+                  int stride, int pad, const float *restrict w, const float *restrict b) {
     int L_out = (L_in - 1) * stride - 2 * pad + K;
     for (int lo = 0; lo < L_out; ++lo) {
         float *o = out + (size_t)lo * C_out;
@@ -289,7 +289,7 @@ def cpu_has_avx2_fma() -> bool:
 
 
 def compile_flags() -> list[str]:
-    flags = ['-O3', '-std=c99', '-fPIC', '-shared', '-fno-math-errno']
+    flags = ['-O3', '-std=gnu99', '-ffp-contract=fast', '-fPIC', '-shared', '-fno-math-errno']
     if cpu_has_avx2_fma():
         flags += ['-mavx2', '-mfma']
     return flags

@@ -283,6 +283,11 @@ def bench_service_process(preset: str, threads: int, repeats: int, precision: st
             proc.kill()
 
 
+def _cpu_model() -> str:
+    from i2d_common.device import cpu_model
+    return cpu_model()
+
+
 def report(res: dict, args, command: str) -> str:
     s, h, c = res['service']['service'], res['service']['handler'], res['service']['core_b1']
     tr = res['train']
@@ -291,7 +296,8 @@ def report(res: dict, args, command: str) -> str:
         '',
         f'Measured {res["date"]} with `{command}`',
         '',
-        f'Machine: `uname -m` = {res["arch"]}, `nproc` = {res["nproc"]}, torch {torch.__version__}, '
+        f'Machine: {_cpu_model()} (torch CPU capability {torch.backends.cpu.get_cpu_capability()}), '
+        f'`uname -m` = {res["arch"]}, `nproc` = {res["nproc"]}, torch {torch.__version__}, '
         f'{args.threads} torch threads, preset `{args.preset if not args.checkpoint else "of the checkpoint"}` ({res["params"] / 1e6:.2f} M parameters, '
         f'{res["service"]["size"]}, P+1 = {res["service"]["context_frames"]}, H = {res["service"]["horizon"]}, '
         f'{res["sampler_steps"]} Euler steps, plan-warp guide {"on" if res["plan_warp"] else "off"}), '
