@@ -21,9 +21,13 @@ from .synthetic_bag import write_bag
 pytestmark = pytest.mark.usefixtures('one_thread')   # (conftest.py)
 
 
-def tiny(seed: int = 0) -> LatentWorldModel:
+def tiny(seed: int = 0, future_frames: str = 'rollout') -> LatentWorldModel:
     torch.manual_seed(seed)
-    return randomize_(LatentWorldModel(C.tiny_latent()), seed=seed, scale=0.1).eval()
+    cfg = C.tiny_latent().replace(future_frames=future_frames)
+    return randomize_(LatentWorldModel(cfg), seed=seed, scale=0.1).eval()
+
+
+MODES = pytest.mark.parametrize('future_frames', ['rollout', 'direct'])
 
 
 def frames_of(b: int, t: int, size: int = 16, seed: int = 0) -> torch.Tensor:
@@ -53,7 +57,9 @@ def contexts(bag):
 def test_presets_and_older_configs():
     cfg = C.latent()
     assert cfg.space == 'latent' and cfg.latent_shape == (8, 16, 16) and cfg.edm.n_sampling_steps == 1
-    assert C.WorldModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert C.WorldModelConfig.from_dict(cfg.to_dict()) == cfg and cfg.future_frames == 'direct'
+    with pytest.raises(C.ConfigError, match='future_frames'):
+        cfg.replace(future_frames='sideways')
     old = C.default().to_dict()
     del old['latent']                          # a checkpoint written before the latent model existed
     assert C.WorldModelConfig.from_dict(old) == C.default()
@@ -98,8 +104,9 @@ def test_autoencoder_training_lowers_the_reconstruction_error(tmp_path):
         load_autoencoder(tmp_path / 'bad.pt')
 
 
-def test_imagine_shapes_determinism_and_partial_horizon():
-    model = tiny()
+@MODES
+def test_imagine_shapes_determinism_and_partial_horizon(future_frames):
+    model = tiny(future_frames=future_frames)
     cfg = model.config
     batch = make_batch(cfg, b=3)
     ctx = batch['frames'][:, :cfg.context_frames]
@@ -124,8 +131,9 @@ def test_imagine_shapes_determinism_and_partial_horizon():
         model.imagine(ctx, batch['trajectory'], context_latents=torch.zeros(3, 2, *cfg.latent_shape))
 
 
-def test_the_trajectory_reaches_the_imagined_frame():
-    model = tiny()
+@MODES
+def test_the_trajectory_reaches_the_imagined_frame(future_frames):
+    model = tiny(future_frames=future_frames)
     cfg = model.config
     batch = make_batch(cfg, b=2)
     ctx = batch['frames'][:, :cfg.context_frames]
@@ -137,9 +145,10 @@ def test_the_trajectory_reaches_the_imagined_frame():
     assert (a - b).abs().mean() > 1e-5    # float noise is ~1e-7; these differ by ~1e-4 at this init
 
 
-def test_loss_decreases_on_a_tiny_synthetic_set_and_the_autoencoder_stays_frozen():
+@MODES
+def test_loss_decreases_on_a_tiny_synthetic_set_and_the_autoencoder_stays_frozen(future_frames):
     torch.manual_seed(0)
-    model = LatentWorldModel(C.tiny_latent())
+    model = LatentWorldModel(C.tiny_latent().replace(future_frames=future_frames))
     cfg = model.config
     frames = frames_of(8, cfg.clip_frames, seed=2)
     traj = torch.zeros(8, cfg.horizon, 2)
@@ -190,6 +199,9 @@ def test_checkpoint_save_load_and_dispatch(tmp_path):
     assert torch.equal(loaded.autoencoder.scale, model.autoencoder.scale)
     with pytest.raises(CheckpointError, match="'latent' model"):
         DiffDreamer.load(path)
+    direct = LatentWorldModel(cfg.replace(future_frames='direct'))   # what a rollout model may start
+    direct.load_weights(path)
+    assert torch.equal(direct.denoiser.net.stem.weight, model.denoiser.net.stem.weight)
     assert isinstance(model_for_config(C.tiny()), DiffDreamer)
     assert isinstance(model_for_config(C.tiny_latent()), LatentWorldModel)
 
@@ -205,8 +217,9 @@ def test_latent_clips_carry_the_encoded_frames(contexts):
         assert torch.allclose(item['latents'], want, atol=1e-5)
 
 
-def test_imagination_env_keeps_a_latent_window():
-    model = tiny()
+@MODES
+def test_imagination_env_keeps_a_latent_window(future_frames):
+    model = tiny(future_frames=future_frames)
     cfg = model.config
     batch = make_batch(cfg, b=2)
     env = ImaginationEnv(model, stride=1, seed=0)
@@ -285,10 +298,28 @@ def test_bench_imagination_reports_both_sides_in_one_run(bag, tmp_path):
     out = tmp_path / 'report.md'
     assert B.main(['--models', f'latent={tmp_path / "latent.pt"}', 'pixel=preset:tiny', '--contexts', str(bag),
                    '--batches', '1', '2', '--steps', '1', '--rounds', '2', '--scenarios', 'test_traffic',
-                   '--parts', '--part-repeats', '1', '--out', str(out)]) == 0
+                   '--parts', '--part-repeats', '1', '--unet-sizes', '--out', str(out)]) == 0
     text = out.read_text()
     assert '| batch (sub-envs) | simulator | latent | pixel |' in text
     rows = [r for r in text.splitlines() if r.startswith('| 1 |') or r.startswith('| 2 |')]
     assert len(rows) == 2 and all(r.count('x |') == 2 for r in rows)
     assert 'denoiser call (1 latent frame)' in text and 'denoiser call (15 frames)' in text
-    assert '/proc/loadavg' in text
+    assert '/proc/loadavg' in text and 'latent 8x16x16, 1 frame, context on channels (latent) | 2 |' in text
+
+
+def test_direct_frames_do_not_depend_on_the_frames_before_them():
+    """'direct': frame k comes from the recorded context and pose k. With the same weights, frame 1 is
+    the same call in both modes (what stride-1 imagination uses) and the later frames differ (in
+    'rollout' they feed each other); a path changed after step 5 leaves frames 1..5 alone."""
+    direct, rollout = tiny(future_frames='direct'), tiny(future_frames='rollout')
+    cfg = direct.config
+    batch = make_batch(cfg, b=2)
+    ctx = batch['frames'][:, :cfg.context_frames]
+    a = direct.imagine(ctx, batch['trajectory'], seed=3)['latents']
+    b = rollout.imagine(ctx, batch['trajectory'], seed=3)['latents']
+    assert torch.allclose(a[:, 0], b[:, 0], atol=1e-5)
+    assert not torch.allclose(a[:, 1:], b[:, 1:], atol=1e-4)
+    later = batch['trajectory'].clone()
+    later[:, 5:, 1] += 1.0                      # a different path after step 5 leaves frames 1..5 alone
+    c = direct.imagine(ctx, later, seed=3)['latents']
+    assert torch.allclose(a[:, :5], c[:, :5], atol=1e-6) and not torch.allclose(a[:, 5:], c[:, 5:], atol=1e-4)

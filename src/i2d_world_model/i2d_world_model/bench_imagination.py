@@ -140,6 +140,48 @@ def part_timings(models, batches, repeats: int = 5) -> list[str]:
     return rows
 
 
+UNET_VARIANTS = {
+    # name: (VideoUNetConfig kwargs, frames per call, channels per frame, frame side, guide channels)
+    'pixel 64x64, P+1+H = 15 frames (default)': (dict(), 15, 3, 64, 4),
+    'pixel 64x64, 1 frame, context on channels': (dict(temporal_from_level=3), 1, 3, 64, 3 * 5 + 4),
+    'latent 8x16x16, 1 frame, context on channels (latent)': (
+        dict(patch_size=1, temporal_from_level=3, temporal_kind='conv', temporal_kernel=1), 1, 8, 16, 8 * 5 + 9),
+    'latent 8x16x16, 1 frame, channels (64, 96, 128)': (
+        dict(patch_size=1, channels=(64, 96, 128), temporal_from_level=3, temporal_kind='conv', temporal_kernel=1),
+        1, 8, 16, 8 * 5 + 9),
+    'latent 8x16x16, P+1+H = 15 frames': (dict(patch_size=1), 15, 8, 16, 9),
+}
+"""Denoiser networks timed by `--unet-sizes`: where the default's cost comes from (frames per call,
+resolution), one network call each (an imagine makes n_sampling_steps of them)."""
+
+
+def unet_timings(batches, repeats: int = 5) -> list[str]:
+    """ms per sample of one denoiser call of each UNET_VARIANTS network (random weights), in turn."""
+    from .config import VideoUNetConfig
+    from .video_unet import VideoUNet
+    rows = ['| network (one call) | batch | ms per sample, median / min |', '|---|---|---|']
+    for b in batches:
+        fns = {}
+        for name, (kw, f, c, side, g) in UNET_VARIANTS.items():
+            torch.manual_seed(0)
+            h = max(1, f - 6)
+            net = VideoUNet(VideoUNetConfig(**kw), n_frames=f, horizon=h, traj_dim=26, in_channels=c,
+                            guide_channels=g).eval()
+            args = (torch.randn(b, f, c, side, side), torch.zeros(b, f), torch.zeros(b, f, dtype=torch.bool),
+                    torch.randn(b, c, side, side), torch.randn(b, h, 26), torch.randn(b, f, g, side, side))
+            fns[name] = lambda net=net, args=args: net(*args)
+        ts = {k: [] for k in fns}
+        with torch.no_grad():
+            for r in range(repeats + 1):
+                for k, fn in fns.items():
+                    t = time.perf_counter()
+                    fn()
+                    if r:
+                        ts[k].append((time.perf_counter() - t) * 1e3 / b)
+        rows += [f'| {k} | {b} | {np.median(v):.2f} / {min(v):.2f} |' for k, v in ts.items()]
+    return rows
+
+
 @entry_point('bench_imagination')
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -155,6 +197,8 @@ def main(argv=None) -> int:
     ap.add_argument('--out', default='', help='append the report (markdown) to this file')
     ap.add_argument('--parts', action='store_true', help='also time the parts of each model\'s imagined step')
     ap.add_argument('--part-repeats', type=int, default=5)
+    ap.add_argument('--unet-sizes', action='store_true',
+                    help='also time one call of denoiser networks by frames per call and resolution (UNET_VARIANTS)')
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     from i2d_policy.actions import DEFAULT_ACTION_SPACE
@@ -207,6 +251,10 @@ def main(argv=None) -> int:
         lines += ['', 'Where the time goes (the parts of one imagined step, timed in turn; '
                   f'`/proc/loadavg` now `{_loadavg()}`):', '']
         lines += part_timings(models, args.batches, args.part_repeats)
+    if args.unet_sizes:
+        lines += ['', 'One denoiser call by frames per call and resolution (random weights, timed in turn; '
+                  f'`/proc/loadavg` now `{_loadavg()}`):', '']
+        lines += unet_timings(args.batches, args.part_repeats)
     report = '\n'.join(lines) + '\n'
     print(report)
     if args.out:

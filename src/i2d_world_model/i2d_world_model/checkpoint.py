@@ -40,9 +40,10 @@ RUNTIME_KEYS = frozenset({
     'edm.P_mean', 'edm.P_std', 'edm.sigma_min', 'edm.sigma_max', 'edm.rho', 'edm.n_sampling_steps',
     'edm.sampler', 'edm.guidance_scale', 'loss.lambda_dynamics', 'loss.lambda_structure',
     'loss.lambda_reward', 'loss.context_dropout', 'loss.lambda_termination', 'loss.termination_pos_weight',
-    'trajectory.dropout', 'unet.dropout',
+    'trajectory.dropout', 'unet.dropout', 'future_frames',
 })
-"""Config fields that do not affect the weights' meaning; they may differ between checkpoint and model."""
+"""Config fields that do not affect the weights' meaning; they may differ between checkpoint and model
+(future_frames: what a latent model is trained and asked for, so a 'rollout' model may start a 'direct' one)."""
 
 
 class CheckpointError(RuntimeError):

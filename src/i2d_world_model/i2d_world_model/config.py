@@ -281,7 +281,7 @@ class LatentConfig(_DictMixin):
 class WorldModelConfig(_DictMixin):
     """The whole world model: frame geometry, clip layout and the component configs."""
 
-    ADDED_LATER = ('plan_warp', 'warp', 'termination_head', 'latent')
+    ADDED_LATER = ('plan_warp', 'warp', 'termination_head', 'latent', 'future_frames')
     ABSENT_AS = {'termination_head': False}  # checkpoints written before the head have none
 
     image_height: int = 64
@@ -312,6 +312,11 @@ class WorldModelConfig(_DictMixin):
     """Camera geometry and heading model of the plan warp (used when plan_warp is on)."""
     latent: LatentConfig = field(default_factory=LatentConfig)
     """The frame autoencoder (used when space is 'latent')."""
+    future_frames: str = 'rollout'
+    """Latent model only: how `imagine` makes future frame k > 1. 'rollout': from the frames imagined
+    before it (one step's motion at a time, autoregressive); 'direct': from the recorded context and
+    the trajectory's pose at k, like DiffDreamer's joint frames (trained on offsets k = 1..H, k = 1 a
+    third of the time). Frame 1, all that stride-1 imagination uses, is the same call in both."""
     termination_head: bool = True
     """Also predict, from the reward head's features, the probability that the episode terminates
     (collision, off-road) at each future step (termination_head.py; DreamerV3's continue head, not
@@ -321,6 +326,7 @@ class WorldModelConfig(_DictMixin):
         _check(self.past_frames >= 0, 'past_frames must be >= 0')
         _check(self.horizon >= 1, 'horizon must be >= 1')
         _check(self.space in ('pixel', 'latent'), "space must be 'pixel' or 'latent'")
+        _check(self.future_frames in ('rollout', 'direct'), "future_frames must be 'rollout' or 'direct'")
         div = self.unet.patch_size * 2 ** (len(self.unet.channels) - 1) * (4 if self.space == 'latent' else 1)
         _check(self.image_height % div == 0 and self.image_width % div == 0,
                f'image size {self.image_height}x{self.image_width} must be divisible by '
@@ -386,11 +392,12 @@ def large() -> WorldModelConfig:
 def latent() -> WorldModelConfig:
     """CPU preset for imagination faster than the simulator (latent_world_model.py): 64 x 64 frames
     as 8 x 16 x 16 latents of a frame autoencoder, one future frame per denoiser call (the context
-    stacked on channels, DIAMOND style; H = 9 by rolling it out), a 2-D U-Net at 16 / 8 / 4 with
+    stacked on channels, DIAMOND style; frames k > 1 of an imagine directly from the context and the
+    pose at k, future_frames 'direct'), a 2-D U-Net at 16 / 8 / 4 with
     channels (32, 64, 96), the plan-warp guide warped in latent space, 1 Euler step (measured:
     docs/world_model_training.md, "Imagination cheaper than the simulator")."""
     return WorldModelConfig(
-        space='latent', plan_warp=True, edm=EDMConfig(n_sampling_steps=1),
+        space='latent', plan_warp=True, edm=EDMConfig(n_sampling_steps=1), future_frames='direct',
         unet=VideoUNetConfig(patch_size=1, channels=(32, 64, 96), temporal_from_level=3, temporal_kind='conv',
                              temporal_kernel=1),
     )

@@ -19,6 +19,10 @@ things, each measured (docs/world_model_training.md, "Imagination cheaper than t
   conditioned on that step's own motion (Delta X, Delta Y) = tau_{i+1} - tau_i, as the
   autoregressive baseline is. `imagine` rolls it out H times in latent space (no decode in between);
   `n_frames=1` stops after the first, all that stride-1 imagination uses.
+- **Frames k > 1** (`config.future_frames`): 'rollout' makes each from the frames imagined before
+  it (autoregressive); 'direct' makes frame k from the recorded context and the trajectory's pose
+  at k (the offset is read off that pose: the waypoint and the warp to it), none depending on
+  another, as DiffDreamer's joint frames; trained on offsets k = 1..H. Frame 1 is the same call.
 - **One Euler step** (EDM's sigma_max -> 0 jump; the default preset measured 2 vs 1 steps within
   0.05 dB, docs/world_model_training.md "Sampler steps").
 
@@ -42,10 +46,19 @@ from .config import WorldModelConfig, latent
 from .edm import Denoiser, sample, sample_training_sigma
 from .frame_autoencoder import FrameAutoencoder
 from .losses import world_model_loss
-from .plan_warp import PlanWarp, relative_poses
+from .plan_warp import PlanWarp, poses_from_waypoints, relative_poses
 from .reward_head import StateEncoder, actions_from_trajectory
 from .video_unet import VideoUNet
 from .world_model import WorldModelBase, eval_mode, make_generator
+
+
+def pose_in_frame(pose: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """(..., 3) poses (x, y, yaw) -> the same poses expressed in the frame of the (..., 3) poses `ref`."""
+    d = pose[..., :2] - ref[..., :2]
+    c, s = torch.cos(ref[..., 2]), torch.sin(ref[..., 2])
+    dyaw = pose[..., 2] - ref[..., 2]
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
+                        torch.atan2(torch.sin(dyaw), torch.cos(dyaw))], dim=-1)
 
 
 class LatentWorldModel(WorldModelBase):
@@ -129,11 +142,25 @@ class LatentWorldModel(WorldModelBase):
         else:
             z = self.encode_frames(frames)  # (B, F, C, h, w)
         rows = torch.arange(b, device=z.device)
-        j = torch.randint(0, cfg.horizon, (b,), device=z.device)
-        win = z[rows[:, None], j[:, None] + torch.arange(n_ctx + 1, device=z.device)[None, :]]  # (B, P+2, ...)
-        step = actions_from_trajectory(traj)[rows, j][:, None]  # (B, 1, 2)
-        motion = self._motion(traj)
-        motion = motion[rows, j][:, None] if motion is not None else None
+        if cfg.future_frames == 'direct':   # offset k = 1..H (k = 1 a third of the time) from a window at j
+            hz = cfg.horizon
+            k = torch.where(torch.rand(b, device=z.device) < 1 / 3, torch.ones(b, dtype=torch.long, device=z.device),
+                            torch.randint(2, hz + 1, (b,), device=z.device)) if hz > 1 else \
+                torch.ones(b, dtype=torch.long, device=z.device)
+            j = (torch.rand(b, device=z.device) * (hz - k + 1)).long().clamp(max=hz - k)
+            idx = torch.cat([j[:, None] + torch.arange(n_ctx, device=z.device)[None, :], (j + n_ctx - 1 + k)[:, None]], 1)
+            win = z[rows[:, None], idx]  # (B, P+2, ...): the window's context and frame j+P+k
+            poses = poses_from_waypoints(traj, cfg.warp.heading_lag_m)
+            poses = torch.cat([torch.zeros_like(poses[:, :1]), poses], dim=1)  # pose 0 = the origin
+            rel = pose_in_frame(poses[rows, j + k], poses[rows, j])[:, None]  # (B, 1, 3): target in frame j
+            step = rel[..., :2]
+            motion = rel if self.warp is not None else None
+        else:
+            j = torch.randint(0, cfg.horizon, (b,), device=z.device)
+            win = z[rows[:, None], j[:, None] + torch.arange(n_ctx + 1, device=z.device)[None, :]]  # (B, P+2, ...)
+            step = actions_from_trajectory(traj)[rows, j][:, None]  # (B, 1, 2)
+            motion = self._motion(traj)
+            motion = motion[rows, j][:, None] if motion is not None else None
         sigma = sample_training_sigma(b, cfg.edm, device=z.device)
         target = win[:, n_ctx:]
         noisy = target + sigma.view(-1, 1, 1, 1, 1) * torch.randn_like(target)
@@ -178,13 +205,18 @@ class LatentWorldModel(WorldModelBase):
             if tuple(z.shape) != (b, n_ctx, *cfg.latent_shape):
                 raise ValueError(f'context_latents must have shape {(b, n_ctx, *cfg.latent_shape)}, got {tuple(z.shape)}')
         gen = make_generator(seed, self.device)
-        steps = actions_from_trajectory(traj)
-        motion = self._motion(traj)
+        direct = cfg.future_frames == 'direct'
+        if direct:   # frame i from the context and pose i in the current frame (the trajectory's own frame)
+            steps = traj
+            motion = poses_from_waypoints(traj, cfg.warp.heading_lag_m) if self.warp is not None else None
+        else:        # frame i from the frames before it and the motion of step i
+            steps = actions_from_trajectory(traj)
+            motion = self._motion(traj)
         new = []
         with eval_mode(self):
             lat = z
             for i in range(n):
-                win = lat[:, -n_ctx:]
+                win = z if direct else lat[:, -n_ctx:]
                 emb = self.traj_embed(steps[:, i:i + 1])
                 mot = motion[:, i:i + 1] if motion is not None else None
 
