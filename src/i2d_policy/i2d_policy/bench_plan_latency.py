@@ -341,8 +341,10 @@ def simd_path() -> str:
 
     native = (f'native kernel {LIB_INFO["simd"]} (`{LIB_INFO["flags"]}`)' if LIB_INFO
               else 'native kernel not built')
+    from .onnx_path import runtime_version
+
     return (f'torch CPU capability {torch.backends.cpu.get_cpu_capability()}, precision fp32 '
-            f'(the DPA has no reduced-precision path), {native}')
+            f'(the DPA has no reduced-precision path), {native}, {runtime_version()}')
 
 
 def machine() -> list[str]:

@@ -78,14 +78,14 @@ from .ddim import DDIMSampler
 from .dpa import DiffusionPolicyActor, DPAConfig
 from .state_encoder import FrameContext, StateEncoder
 
-FAST_PATHS = ('native', 'traced', 'unrolled', 'traced_unet', 'eager')
+FAST_PATHS = ('onnx', 'native', 'traced', 'unrolled', 'traced_unet', 'eager')
 """'native': encoder parts traced, the whole K-step DDIM loop over the U-Net in one call of a small
 C kernel (:mod:`i2d_policy.native_sampler`; falls back to 'unrolled' where it cannot be built);
 'traced': encoder parts and the U-Net step traced; 'unrolled': also the whole DDIM loop as one
 TorchScript graph; 'traced_unet': only the U-Net step (``DiffusionPolicyActor.trace_unet``);
 'eager': plain PyTorch."""
-NATIVE_TOLERANCE = 1e-3
-"""Largest |native - torch| of a plan's x0 (in [-1, 1]) accepted by the start-up check."""
+KERNEL_TOLERANCE = 1e-3
+"""Largest |onnx or native - torch| of a plan's x0 (in [-1, 1]) accepted by the start-up check."""
 REPLAN_MODES = ('status', 'period')
 PERIOD_RESET_GAP = 4.0
 """Period mode: a gap of more than this many periods between frames resets the context."""
@@ -413,24 +413,29 @@ class DPAPlanner:
                     raise PlannerSetupError(f'checkpoint {cfg.checkpoint!r}: {exc}') from exc
             self.eta = 0.0 if recommended is None else recommended
         self.fast_path = cfg.fast_path
-        """The path that runs: cfg.fast_path, or 'unrolled' where 'native' fell back."""
+        """The path that runs: cfg.fast_path, or 'unrolled' where 'onnx' / 'native' fell back."""
         self.fallback_reason = ''
-        """Why 'native' fell back to 'unrolled' (empty when it did not)."""
+        """Why 'onnx' / 'native' fell back to 'unrolled' (empty when it did not)."""
+        self.encoder_fallback_reason = ''
+        """Why 'onnx' runs the state encoder as TorchScript graphs instead (empty when it does not)."""
         self._encoder: Any = actor.encoder
         self._eps_net: Any = None
         self._loop: Any = None
-        self._native: Any = None
+        self._kernel: Any = None
+        """The K-step sampler of 'onnx' / 'native': ``sample(state, x, noise) -> x0``."""
         self.timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        if cfg.fast_path in ('traced', 'unrolled', 'native'):
+        if cfg.fast_path == 'onnx':
+            self._encoder = self._checked_onnx_encoder()
+        elif cfg.fast_path in ('traced', 'unrolled', 'native'):
             self._encoder = self._checked_encoder()
         if eps_net is not None:
             self._eps_net = eps_net
         elif cfg.fast_path in ('traced', 'traced_unet'):
             self._eps_net = actor.trace_unet(1)
-        if cfg.fast_path == 'native' and eps_net is None:
-            self._native = self._checked_native()
-            if self._native is None:
+        if cfg.fast_path in ('onnx', 'native') and eps_net is None:
+            self._kernel = self._checked_kernel(cfg.fast_path)
+            if self._kernel is None:
                 self.fast_path = 'unrolled'
         if self.fast_path == 'unrolled' and eps_net is None:
             self._loop = self._trace_loop()
@@ -456,25 +461,48 @@ class DPAPlanner:
             return self.actor.encoder
         return traced
 
-    def _checked_native(self) -> Any:
-        """The native sampler, checked against the torch sampler on a random state; None (and
-        ``fallback_reason`` set, logged) where it cannot run here or differs."""
-        from .native_sampler import NativeDDIM, NativeUnavailable
+    def _checked_onnx_encoder(self) -> Any:
+        """The state encoder as onnxruntime sessions, checked against eager like the traced one;
+        the TorchScript graphs (``_checked_encoder``) where it cannot run here or differs."""
+        from .onnx_path import OnnxEncoder, OnnxUnavailable
         try:
             if self.device.type != 'cpu':
-                raise NativeUnavailable(f'runs on the CPU only (device {self.device})')
-            native = NativeDDIM(self.actor.unet, self.actor.sampler, self.eta)
-            err = self._native_error(native)
-            if not err <= NATIVE_TOLERANCE:
-                raise NativeUnavailable(f'differs from the torch sampler by {err:.3g} (> {NATIVE_TOLERANCE:g})')
+                raise OnnxUnavailable(f'runs on the CPU only (device {self.device})')
+            with self._encoder_threads():
+                enc = OnnxEncoder(self.actor.encoder, _FrameTokens(self.actor.encoder).eval(),
+                                  _StateHead(self.actor.encoder).eval())
+                err = enc.max_error()
+            if not err <= 1e-3:
+                raise OnnxUnavailable(f'differs from eager by {err:.3g}')
+        except Exception as exc:  # noqa: BLE001 - any failure falls back to the TorchScript graphs
+            self.encoder_fallback_reason = f'{type(exc).__name__}: {exc}'
+            self._log(f'onnx state encoder unavailable ({self.encoder_fallback_reason}); tracing it')
+            return self._checked_encoder()
+        return enc
+
+    def _checked_kernel(self, kind: str) -> Any:
+        """The 'onnx' or 'native' K-step sampler, checked against the torch sampler on a random
+        state; None (and ``fallback_reason`` set, logged) where it cannot run here or differs."""
+        try:
+            if self.device.type != 'cpu':
+                raise RuntimeError(f'runs on the CPU only (device {self.device})')
+            if kind == 'onnx':
+                from .onnx_path import OnnxDDIM
+                kernel = OnnxDDIM(self.actor.unet, self.actor.sampler, self.eta, self.threads)
+            else:
+                from .native_sampler import NativeDDIM
+                kernel = NativeDDIM(self.actor.unet, self.actor.sampler, self.eta)
+            err = self._kernel_error(kernel)
+            if not err <= KERNEL_TOLERANCE:
+                raise RuntimeError(f'differs from the torch sampler by {err:.3g} (> {KERNEL_TOLERANCE:g})')
         except Exception as exc:  # noqa: BLE001 - any failure falls back to the TorchScript loop
             self.fallback_reason = f'{type(exc).__name__}: {exc}'
-            self._log(f"fast_path 'native' unavailable ({self.fallback_reason}); using 'unrolled'")
+            self._log(f"fast_path '{kind}' unavailable ({self.fallback_reason}); using 'unrolled'")
             return None
-        return native
+        return kernel
 
-    def _native_error(self, native: Any, seed: int = 12345) -> float:
-        """Largest |native - torch sampler| of x0 for a random state (the same noise)."""
+    def _kernel_error(self, kernel: Any, seed: int = 12345) -> float:
+        """Largest |kernel - torch sampler| of x0 for a random state (the same noise)."""
         a = self.action_space
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -482,7 +510,7 @@ class DPAPlanner:
         ref = self.actor.sampler.sample(self.actor.unet, state, seed=seed, eta=self.eta,
                                         horizon=a.horizon, n_bins=a.n_bins).x0
         x, noise = self._draw(seed)
-        got = native.sample(state, x, noise)
+        got = kernel.sample(state, x, noise)
         return float((got - ref).abs().max())
 
     def _draw(self, seed: int) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -563,7 +591,9 @@ class DPAPlanner:
         h, w = self.image_size
         return (f'{self.source}; K={self.n_steps}, P={self.context_length}, {w}x{h}, eta {self.eta:g}, '
                 f'{self.fast_path}'
-                + (f' (native unavailable: {self.fallback_reason})' if self.fallback_reason else '')
+                + (f' ({self.cfg.fast_path} unavailable: {self.fallback_reason})' if self.fallback_reason else '')
+                + (f' (onnx encoder unavailable: {self.encoder_fallback_reason})'
+                   if self.encoder_fallback_reason else '')
                 + f', {self.device}, {self.threads} thread(s), '
                 + (self.encoder_choice or f'encoder threads: {self.encoder_threads}'))
 
@@ -594,10 +624,10 @@ class DPAPlanner:
         """K denoising steps from ``state`` with noise from ``seed`` -> (H,) int64 bins."""
         t0 = time.perf_counter()
         a = self.action_space
-        if self._native is not None:
+        if self._kernel is not None:
             with torch.inference_mode():
                 x, noise = self._draw(seed)
-                x0 = self._native.sample(state, x, noise)
+                x0 = self._kernel.sample(state, x, noise)
         elif self._loop is not None:
             x0 = self._sample_unrolled(state, seed)
         else:  # the sampler itself (predict_action would also run the value head)
