@@ -26,12 +26,13 @@ def test_report_has_every_variant_and_node(tmp_path, capsys):
     assert '- node `traced_enc1`: ' in text and ', traced, cpu,' in text
 
 
-def test_native_variant_reports_the_path_it_ran(tmp_path):
+def test_onnx_variant_reports_the_path_it_ran(tmp_path):
     torch.manual_seed(0)
     ckpt = DiffusionPolicyActor(tiny_dpa_config(n_steps=5)).save(tmp_path / 'tiny.pt')
     out = tmp_path / 'report.md'
-    assert B.main(['--checkpoint', str(ckpt), '--plans', '2', '--paths', 'unrolled', 'native',
+    assert B.main(['--checkpoint', str(ckpt), '--plans', '2', '--paths', 'unrolled', 'onnx',
                    '--encoder-threads', '1', '--out', str(out)]) == 0
     text = out.read_text()
-    assert '| `unrolled` |' in text and '| `native` |' in text   # not '(ran unrolled)': cc is here
-    assert 'native kernel AVX2+FMA' in text or 'native kernel scalar' in text
+    assert '| `unrolled` |' in text and '| `onnx` |' in text   # not '(ran unrolled)': onnxruntime is here
+    import onnxruntime
+    assert f'onnxruntime {onnxruntime.__version__}' in text

@@ -52,9 +52,9 @@ def test_every_fast_path_plans_what_predict_action_samples(tiny_checkpoint, eta)
         ctx = [frames[0]] * max(0, 2 - t) + frames[max(0, t - 2):t + 1]
         clip = torch.from_numpy(np.stack(ctx)).permute(0, 3, 1, 2)[None]
         ref.append(actor.predict_action(frames=clip, seed=plan_seed(5, 1, t), eta=eta)['bins'][0].numpy())
-    for fast_path in ('eager', 'traced_unet', 'traced', 'unrolled', 'native', 'onnx'):
+    for fast_path in ('eager', 'traced_unet', 'traced', 'unrolled', 'onnx'):
         planner = DPAPlanner(DPAPlannerConfig(fast_path=fast_path, eta=eta, warmup=1), actor=actor)
-        assert planner.fast_path == fast_path, planner.fallback_reason  # cc and onnxruntime are on every test machine
+        assert planner.fast_path == fast_path, planner.fallback_reason  # onnxruntime is pinned: on every test machine
         got = [planner.plan(f, plan_seed(5, 1, t)).bins for t, f in enumerate(frames)]
         assert np.array_equal(np.stack(got), np.stack(ref)), fast_path
         assert set(planner.timings) == {'push', 'state', 'sample'}

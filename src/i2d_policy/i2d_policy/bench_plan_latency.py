@@ -1,14 +1,14 @@
 """Plan latency of the DPA: camera frame in -> nav_msgs/Path out, p50 / p99, with a breakdown.
 
     python -m i2d_policy.bench_plan_latency [--plans 200] [--ros] [--checkpoint C] \\
-        [--paths eager traced_unet traced unrolled native] [--threads 1] [--compile] \\
+        [--paths eager traced_unet traced unrolled onnx] [--threads 1] [--compile] \\
         [--out docs/benchmarks/dpa_latency.md]
 
 It prints the path it ran: the CPU (``i2d_common.device.cpu_model``), torch's SIMD kernels
 (``torch.backends.cpu.get_cpu_capability()``: AVX512 / AVX2 / DEFAULT), the precision (fp32: the
-DPA has no reduced-precision path), the native kernel's build (AVX2+FMA or scalar) and, per
-variant and node, the fast path that really ran ('native' falls back to 'unrolled' where it cannot
-be built).
+DPA has no reduced-precision path), the onnxruntime (and onnx) version and, per variant and node,
+the fast path that really ran ('onnx' falls back to 'unrolled' where onnxruntime is missing or
+differs).
 
 In-core (no ROS transport): for every variant the same frames go through exactly what the node
 does per plan: ``image_to_numpy`` (decode), ``FrameContext.push`` (one backbone pass), the
@@ -336,15 +336,11 @@ def _ready_line(path: Path) -> str:
 
 # ------------------------------------------------------------------------------ report
 def simd_path() -> str:
-    """What ran: torch's kernel level, the precision, the native kernel's build (where built)."""
-    from .native_sampler import LIB_INFO
-
-    native = (f'native kernel {LIB_INFO["simd"]} (`{LIB_INFO["flags"]}`)' if LIB_INFO
-              else 'native kernel not built')
+    """What ran: torch's kernel level, the precision, the onnxruntime version (or why none)."""
     from .onnx_path import runtime_version
 
     return (f'torch CPU capability {torch.backends.cpu.get_cpu_capability()}, precision fp32 '
-            f'(the DPA has no reduced-precision path), {native}, {runtime_version()}')
+            f'(the DPA has no reduced-precision path), {runtime_version()}')
 
 
 def machine() -> list[str]:
@@ -371,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                     help='torch threads of the state encoder (DPAPlannerConfig.encoder_threads, -1 = auto); '
                          'several values: each variant and node once per value, named <path>_enc<n|auto>')
     ap.add_argument('--checkpoint', default='', help='a DPA checkpoint (default: random-init paper-size actor)')
-    ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled', 'native'],
+    ap.add_argument('--paths', nargs='+', default=['naive', 'eager', 'traced_unet', 'traced', 'unrolled', 'onnx'],
                     choices=('naive', 'compiled') + PATH_CHOICES,
                     help="in-core variants; '<path>_nchw': that path with the NCHW backbone (channels_last off)")
     ap.add_argument('--compile', action='store_true', help="add the 'compiled' variant (torch.compile)")
@@ -380,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--thread-variants', type=int, nargs='*', default=[],
                     help="add 'traced_<n>threads' variants run with n torch threads")
     ap.add_argument('--ros', action='store_true', help='also measure through ROS (node processes)')
-    ap.add_argument('--ros-paths', nargs='+', default=['unrolled', 'native'], choices=PATH_CHOICES,
+    ap.add_argument('--ros-paths', nargs='+', default=['unrolled', 'onnx'], choices=PATH_CHOICES,
                     help='fast_path of each node process')
     ap.add_argument('--ros-gap', type=float, default=0.0,
                     help='seconds between a plan received and the next request (0 = back to back)')

@@ -32,13 +32,14 @@ best effort KEEP_LAST 2 (matches a sensor-data camera as well as a reliable one;
 dropped rather than queued behind a slow plan).
 
 Latency (``docs/benchmarks/dpa_latency.md``, ``python -m i2d_policy.bench_plan_latency``):
-``fast_path = 'native'`` (the default) runs the per-frame backbone and the transformer + MLP as
-``torch.jit.trace`` + ``freeze`` graphs, each checked against the eager modules at start (a
-mismatch falls back to eager with a warning), and the K DDIM steps of the U-Net in one call of a C
-kernel built at first use (:mod:`i2d_policy.native_sampler`), checked against the torch sampler at
-start (no compiler, a failed build or a mismatch: 'unrolled', with a warning); ``'traced'`` traces
-the U-Net's per-step part instead; ``'unrolled'`` the whole K-step DDIM loop into one graph;
-``'eager'`` runs plain PyTorch.
+``fast_path = 'onnx'`` (the default) exports the per-frame backbone, the transformer + MLP and the
+whole K-step DDIM loop over the U-Net (one graph) to ONNX at start and runs them with onnxruntime
+(:mod:`i2d_policy.onnx_path`), each checked against the torch modules / sampler at start
+(onnxruntime missing, a failed export or a mismatch: the TorchScript encoder and 'unrolled', with
+a warning and the reason in the ready line). ``'unrolled'`` runs the backbone and the transformer
++ MLP as ``torch.jit.trace`` + ``freeze`` graphs, each checked against the eager modules at start
+(a mismatch falls back to eager with a warning), and the whole K-step DDIM loop as one graph;
+``'traced'`` traces the U-Net's per-step part instead; ``'eager'`` runs plain PyTorch.
 
 The file holds the core (:class:`DPAPlannerConfig`, :class:`DPAPlanner`, :func:`build_actor`,
 :func:`plan_seed`, :class:`PeriodicReplanner`: no rclpy calls, numpy/torch in and out, used by the
@@ -78,14 +79,15 @@ from .ddim import DDIMSampler
 from .dpa import DiffusionPolicyActor, DPAConfig
 from .state_encoder import FrameContext, StateEncoder
 
-FAST_PATHS = ('onnx', 'native', 'traced', 'unrolled', 'traced_unet', 'eager')
-"""'native': encoder parts traced, the whole K-step DDIM loop over the U-Net in one call of a small
-C kernel (:mod:`i2d_policy.native_sampler`; falls back to 'unrolled' where it cannot be built);
-'traced': encoder parts and the U-Net step traced; 'unrolled': also the whole DDIM loop as one
+FAST_PATHS = ('onnx', 'traced', 'unrolled', 'traced_unet', 'eager')
+"""'onnx': the backbone, the transformer + MLP and the whole K-step DDIM loop over the U-Net as ONNX
+graphs run by onnxruntime (:mod:`i2d_policy.onnx_path`; falls back to 'unrolled' where
+onnxruntime is missing or differs); 'traced': encoder parts and the U-Net step traced; 'unrolled':
+encoder parts traced and the whole DDIM loop as one
 TorchScript graph; 'traced_unet': only the U-Net step (``DiffusionPolicyActor.trace_unet``);
 'eager': plain PyTorch."""
 KERNEL_TOLERANCE = 1e-3
-"""Largest |onnx or native - torch| of a plan's x0 (in [-1, 1]) accepted by the start-up check."""
+"""Largest |onnx - torch| of a plan's x0 (in [-1, 1]) accepted by the start-up check."""
 REPLAN_MODES = ('status', 'period')
 PERIOD_RESET_GAP = 4.0
 """Period mode: a gap of more than this many periods between frames resets the context."""
@@ -121,12 +123,11 @@ class DPAPlannerConfig:
     eta: float = -1.0
     """DDIM eta: 0 = deterministic DDIM; > 0 stochastic (1 = the policy PPO fine-tunes); -1 = the
     checkpoint's recommendation (``export_actor --eta``), 0 where it names none or for a random init."""
-    fast_path: str = 'native'
-    """One of :data:`FAST_PATHS`. 'native' is the fastest plan (the K steps in one C call; the
-    kernel is compiled once per machine, ~1 s, then cached; checked against the torch sampler at
-    start) and falls back to 'unrolled' (one TorchScript graph for the K steps, a few seconds of
-    tracing at start: K = 50 ~2-3 s) where there is no C compiler or the check fails; 'traced'
-    starts fastest."""
+    fast_path: str = 'onnx'
+    """One of :data:`FAST_PATHS`. 'onnx' is the fastest plan (three onnxruntime graphs, the K
+    steps in one; exported at start, ~2-7 s for K = 50 on 2 busy cores, checked against torch) and
+    falls back to 'unrolled' (one TorchScript graph for the K steps, a few seconds of tracing at
+    start: K = 50 ~2-3 s) where onnxruntime is missing or the check fails; 'traced' starts fastest."""
     threads: int = 1
     """torch intra-op threads of the sampler (0 = leave torch's default). The U-Net's batch-1
     steps are per-op overhead bound: a second thread does not make them faster."""
@@ -413,28 +414,28 @@ class DPAPlanner:
                     raise PlannerSetupError(f'checkpoint {cfg.checkpoint!r}: {exc}') from exc
             self.eta = 0.0 if recommended is None else recommended
         self.fast_path = cfg.fast_path
-        """The path that runs: cfg.fast_path, or 'unrolled' where 'onnx' / 'native' fell back."""
+        """The path that runs: cfg.fast_path, or 'unrolled' where 'onnx' fell back."""
         self.fallback_reason = ''
-        """Why 'onnx' / 'native' fell back to 'unrolled' (empty when it did not)."""
+        """Why 'onnx' fell back to 'unrolled' (empty when it did not)."""
         self.encoder_fallback_reason = ''
         """Why 'onnx' runs the state encoder as TorchScript graphs instead (empty when it does not)."""
         self._encoder: Any = actor.encoder
         self._eps_net: Any = None
         self._loop: Any = None
         self._kernel: Any = None
-        """The K-step sampler of 'onnx' / 'native': ``sample(state, x, noise) -> x0``."""
+        """The K-step sampler of 'onnx': ``sample(state, x, noise) -> x0``."""
         self.timings: dict[str, float] = {}
         t0 = time.perf_counter()
         if cfg.fast_path == 'onnx':
             self._encoder = self._checked_onnx_encoder()
-        elif cfg.fast_path in ('traced', 'unrolled', 'native'):
+        elif cfg.fast_path in ('traced', 'unrolled'):
             self._encoder = self._checked_encoder()
         if eps_net is not None:
             self._eps_net = eps_net
         elif cfg.fast_path in ('traced', 'traced_unet'):
             self._eps_net = actor.trace_unet(1)
-        if cfg.fast_path in ('onnx', 'native') and eps_net is None:
-            self._kernel = self._checked_kernel(cfg.fast_path)
+        if cfg.fast_path == 'onnx' and eps_net is None:
+            self._kernel = self._checked_kernel()
             if self._kernel is None:
                 self.fast_path = 'unrolled'
         if self.fast_path == 'unrolled' and eps_net is None:
@@ -480,24 +481,20 @@ class DPAPlanner:
             return self._checked_encoder()
         return enc
 
-    def _checked_kernel(self, kind: str) -> Any:
-        """The 'onnx' or 'native' K-step sampler, checked against the torch sampler on a random
-        state; None (and ``fallback_reason`` set, logged) where it cannot run here or differs."""
+    def _checked_kernel(self) -> Any:
+        """The 'onnx' K-step sampler, checked against the torch sampler on a random state; None
+        (and ``fallback_reason`` set, logged) where it cannot run here or differs."""
+        from .onnx_path import OnnxDDIM, OnnxUnavailable
         try:
             if self.device.type != 'cpu':
-                raise RuntimeError(f'runs on the CPU only (device {self.device})')
-            if kind == 'onnx':
-                from .onnx_path import OnnxDDIM
-                kernel = OnnxDDIM(self.actor.unet, self.actor.sampler, self.eta, self.threads)
-            else:
-                from .native_sampler import NativeDDIM
-                kernel = NativeDDIM(self.actor.unet, self.actor.sampler, self.eta)
+                raise OnnxUnavailable(f'runs on the CPU only (device {self.device})')
+            kernel = OnnxDDIM(self.actor.unet, self.actor.sampler, self.eta, self.threads)
             err = self._kernel_error(kernel)
             if not err <= KERNEL_TOLERANCE:
-                raise RuntimeError(f'differs from the torch sampler by {err:.3g} (> {KERNEL_TOLERANCE:g})')
+                raise OnnxUnavailable(f'differs from the torch sampler by {err:.3g} (> {KERNEL_TOLERANCE:g})')
         except Exception as exc:  # noqa: BLE001 - any failure falls back to the TorchScript loop
             self.fallback_reason = f'{type(exc).__name__}: {exc}'
-            self._log(f"fast_path '{kind}' unavailable ({self.fallback_reason}); using 'unrolled'")
+            self._log(f"fast_path 'onnx' unavailable ({self.fallback_reason}); using 'unrolled'")
             return None
         return kernel
 

@@ -15,7 +15,7 @@ threads, all graph optimisations on, no spinning worker threads):
   exactly as :meth:`DDIMSampler.sample` does, so plans stay reproducible and equal to the torch
   sampler's to float rounding. Exporting the 50-step loop from one trace takes ~20 s on a busy
   2-core machine; exporting one step (with its coefficients as scalar inputs) and joining K
-  copies of it with the ``onnx`` helpers takes about a second and gives the same graph.
+  copies of it with the ``onnx`` helpers gives the same graph, ~2 s with the session for K = 50.
 - **the frame tokens** (:class:`OnnxEncoder`, the per-frame backbone + token projection) and
 - **the state head** (transformer + MLP on the P + 1 cached tokens), checked against the eager
   modules at start as the TorchScript ones are.
