@@ -9,8 +9,10 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        # the world model `diffdreamer` serves by default (models/README.md: how it was trained)
-        ('share/' + package_name + '/models', ['models/diffdreamer_default.pt', 'models/README.md']),
+        # the world model `diffdreamer` serves by default and the latent model for imagination at
+        # stride 1 (models/README.md: how they were trained)
+        ('share/' + package_name + '/models', ['models/diffdreamer_default.pt', 'models/latent_default.pt',
+                                               'models/README.md']),
     ],
     install_requires=['setuptools'],
     zip_safe=True,

@@ -282,11 +282,13 @@ def test_train_world_model_latent_needs_an_autoencoder_trains_and_resumes(bag, t
     with pytest.raises(SystemExit):
         T.main(['--bags', str(bag), '--preset', 'tiny', '--model', 'latent', '--out', str(tmp_path / 'x')])
     out = tmp_path / 'run'
-    assert T.main(common + ['--out', str(out), '--steps', '3', '--autoencoder', str(tmp_path / 'ae.pt')]) == 0
+    assert T.main(common + ['--out', str(out), '--steps', '3', '--autoencoder', str(tmp_path / 'ae.pt'),
+                            '--future-frames', 'direct']) == 0
     model = load_any(out / 'model.pt')
     assert isinstance(model, LatentWorldModel) and model.checkpoint_extra['step'] == 3
+    assert model.config.future_frames == 'direct'      # tiny_latent's own is 'rollout'
     assert all(torch.equal(v, model.autoencoder.state_dict()[k]) for k, v in ae.state_dict().items())   # frozen
-    assert T.main(common + ['--out', str(out), '--steps', '5', '--resume']) == 0
+    assert T.main(common + ['--out', str(out), '--steps', '5', '--resume', '--future-frames', 'direct']) == 0
     assert load_any(out / 'model.pt').checkpoint_extra['step'] == 5
     assert 'latents of the recorded frames encoded' in capsys.readouterr().out
 
@@ -323,3 +325,19 @@ def test_direct_frames_do_not_depend_on_the_frames_before_them():
     later[:, 5:, 1] += 1.0                      # a different path after step 5 leaves frames 1..5 alone
     c = direct.imagine(ctx, later, seed=3)['latents']
     assert torch.allclose(a[:, :5], c[:, :5], atol=1e-6) and not torch.allclose(a[:, 5:], c[:, 5:], atol=1e-4)
+
+
+def test_the_shipped_latent_model_loads_and_imagines_at_the_dpa_frame_size():
+    from i2d_world_model.latent_world_model import load_shipped_latent_model, shipped_latent_checkpoint
+    path = shipped_latent_checkpoint()
+    assert path.is_file(), f'{path} missing: the shipped latent model must be in src/i2d_world_model/models/'
+    assert path.stat().st_size < 10 * 2 ** 20
+    model = load_shipped_latent_model()
+    cfg = model.config
+    assert cfg.space == 'latent' and cfg.frame_shape == (3, 64, 64) and cfg.termination_head
+    assert cfg.to_dict() == {**C.latent().to_dict(), 'loss': cfg.loss.to_dict(), 'trajectory': cfg.trajectory.to_dict()}
+    ctx = torch.full((1, cfg.context_frames, 3, 64, 64), 100, dtype=torch.uint8)
+    traj = torch.zeros(1, cfg.horizon, 2)
+    traj[..., 0] = torch.arange(1, cfg.horizon + 1, dtype=torch.float32)
+    out = model.imagine(ctx, traj, seed=0, n_frames=2)
+    assert out['frames'].shape == (1, 2, 3, 64, 64) and torch.isfinite(out['rewards']).all()

@@ -37,6 +37,7 @@ recorded windows' latents. Classifier-free guidance is not implemented (edm.guid
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -270,3 +271,29 @@ class LatentClips(torch.utils.data.Dataset):
                 else slice(t - P, t + H + 1))
         item['latents'] = self.latents[b][rows]
         return item
+
+
+SHIPPED_LATENT_MODEL = Path('models') / 'latent_default.pt'
+"""The shipped latent world model, relative to the package's share folder (and to src/i2d_world_model/)."""
+
+
+def shipped_latent_checkpoint() -> Path:
+    """The installed share folder's ``models/latent_default.pt``, else the source tree's (returned
+    even where no file is; the caller reports it)."""
+    candidates = []
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            candidates.append(Path(get_package_share_directory('i2d_world_model')) / SHIPPED_LATENT_MODEL)
+        except PackageNotFoundError:
+            pass
+    except ImportError:
+        pass
+    candidates.append(Path(__file__).resolve().parents[1] / SHIPPED_LATENT_MODEL)
+    return next((c for c in candidates if c.is_file()), candidates[0])
+
+
+def load_shipped_latent_model(map_location='cpu') -> LatentWorldModel:
+    """The shipped latent world model (models/README.md), e.g. for
+    ``ImaginationPolicyEnv(load_shipped_latent_model(), contexts, n_envs, action_space, ...)``."""
+    return LatentWorldModel.load(shipped_latent_checkpoint(), map_location=map_location).eval()

@@ -78,6 +78,9 @@ class Args:
     """diffdreamer (the paper's joint H-frame model) | autoregressive (the one-step baseline of the
     fidelity study, autoregressive.py): same config, same data, same loss terms | latent (one latent
     frame per call, latent_world_model.py; needs --autoencoder for a fresh run)."""
+    future_frames: str = 'preset'
+    """--model latent: 'rollout' / 'direct' (config.future_frames: frames k > 1 from the imagined ones
+    before them, or from the context and the pose at k, trained on offsets 1..H); 'preset' = the preset's."""
     autoencoder: str = ''
     """--model latent, fresh runs: the frame autoencoder (frame_autoencoder.py's autoencoder.pt) whose
     frozen weights the model takes (its config must match the preset's config.latent)."""
@@ -187,6 +190,8 @@ def parse_args(argv=None) -> Args:
     args = Args(**vars(ns))
     if args.preset not in C.PRESETS:
         p.error(f'--preset must be one of {", ".join(C.PRESETS)}, got {args.preset!r}')
+    if args.future_frames not in ('preset', 'rollout', 'direct'):
+        p.error(f'--future-frames must be preset, rollout or direct, got {args.future_frames!r}')
     if (args.model == 'latent') != (C.PRESETS[args.preset]().space == 'latent'):
         p.error(f'--model {args.model} does not fit --preset {args.preset} (--model latent takes a latent preset)')
     if args.model not in MODELS:
@@ -467,6 +472,8 @@ def _train(args: Args, stop_request) -> int:
         cfg = _override(cfg, '--context-dropout', 'loss', context_dropout=args.context_dropout)
     if args.plan_warp != 'preset':
         cfg = cfg.replace(plan_warp=args.plan_warp == 'on')
+    if args.future_frames != 'preset':
+        cfg = cfg.replace(future_frames=args.future_frames)
     cache_dir = args.cache_dir or 'auto'
     if world > 1 and not is_main:
         dist.barrier()  # rank 0 fills the cache first
