@@ -341,3 +341,17 @@ def test_the_shipped_latent_model_loads_and_imagines_at_the_dpa_frame_size():
     traj[..., 0] = torch.arange(1, cfg.horizon + 1, dtype=torch.float32)
     out = model.imagine(ctx, traj, seed=0, n_frames=2)
     assert out['frames'].shape == (1, 2, 3, 64, 64) and torch.isfinite(out['rewards']).all()
+
+
+def test_stride1_plans_re_express_the_path_from_each_reached_pose():
+    from i2d_world_model.evaluate_fidelity import stride1_plans
+    straight = torch.zeros(2, 9, 2)
+    straight[..., 0] = torch.arange(1, 10, dtype=torch.float32)
+    plans = stride1_plans(straight.numpy(), 2.5)
+    assert plans.shape == (2, 9, 9, 2)
+    assert torch.allclose(torch.from_numpy(plans), straight[:, None].expand(2, 9, 9, 2), atol=1e-5)  # every step: 1..9 m ahead
+    shifted = straight.clone()
+    shifted[..., 1] = 0.5                       # a lane offset reached at step 1, then straight on
+    p = stride1_plans(shifted.numpy(), 0.0)      # heading = segment direction
+    assert abs(p[0, 0, 0, 1] - 0.5) < 1e-5      # step 0 sees the offset ahead
+    assert abs(p[0, 2, 0, 0] - 1.0) < 1e-5 and abs(p[0, 2, 0, 1]) < 1e-5   # from step 2 on: straight ahead

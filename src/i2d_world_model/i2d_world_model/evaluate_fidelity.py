@@ -274,6 +274,43 @@ def _imagine(model, ctx: np.ndarray, traj: np.ndarray, seed: int, batch: int) ->
     return np.concatenate(fr), np.concatenate(rw)
 
 
+def stride1_plans(traj: np.ndarray, heading_lag_m: float) -> np.ndarray:
+    """(N, H, 2) trajectory in step 0's base_link -> (N, H, H, 2): the plan of each step i = 0..H-1 as
+    stride-1 imagination gets it, the trajectory's next H waypoints in the frame of its pose i
+    (heading by plan_warp.poses_from_waypoints), straight on past its end."""
+    from .latent_world_model import pose_in_frame
+    from .plan_warp import poses_from_waypoints
+    t = torch.from_numpy(np.ascontiguousarray(traj, np.float32))
+    n, hz = t.shape[:2]
+    poses = torch.cat([torch.zeros(n, 1, 3), poses_from_waypoints(t, heading_lag_m)], dim=1)  # (N, H+1, 3)
+    last = poses[:, -1:]
+    m = torch.arange(1, hz + 1, dtype=torch.float32).view(1, -1)
+    ext = torch.stack([last[..., 0] + m * torch.cos(last[..., 2]), last[..., 1] + m * torch.sin(last[..., 2]),
+                       last[..., 2].expand(n, hz)], dim=-1)
+    poses = torch.cat([poses, ext], dim=1)  # (N, 2H+1, 3)
+    plans = [pose_in_frame(poses[:, i + 1:i + 1 + hz], poses[:, i:i + 1])[..., :2] for i in range(hz)]
+    return torch.stack(plans, dim=1).numpy()
+
+
+def _imagine_stride1(model, ctx: np.ndarray, traj: np.ndarray, seed: int, batch: int) -> np.ndarray:
+    """H policy steps of stride-1 imagination (ImaginationEnv's: one imagine per step, its first frame
+    slides into the window, the plan re-expressed from the pose reached) -> (N, H, h, w, 3) uint8."""
+    cfg = model.config
+    plans = stride1_plans(traj, cfg.warp.heading_lag_m)
+    partial = getattr(model, 'imagines_latents', False)
+    out = []
+    for i in range(0, len(ctx), batch):
+        window = torch.from_numpy(np.ascontiguousarray(ctx[i:i + batch].transpose(0, 1, 4, 2, 3)))
+        frames = []
+        for k in range(cfg.horizon):
+            kw = {'n_frames': 1} if partial else {}
+            f = model.imagine(window, torch.from_numpy(plans[i:i + batch, k]), seed=seed + 1000 * k + i, **kw)['frames'][:, :1]
+            frames.append(f)
+            window = torch.cat([window[:, 1:], f.to(window.device)], dim=1)
+        out.append(torch.cat(frames, dim=1).permute(0, 1, 3, 4, 2).cpu().numpy())
+    return np.concatenate(out)
+
+
 def _per_step(pred: np.ndarray, future: np.ndarray) -> dict[str, np.ndarray]:
     """(N, H, h, w, 3) predicted and recorded futures -> {'psnr', 'ssim'}: (N, H) each."""
     n, hz = future.shape[:2]
@@ -448,6 +485,9 @@ def main(argv=None) -> int:
     ap.add_argument('--termination-only', action='store_true',
                     help='--bags: evaluate only the termination head of --checkpoint (no imagination, no references)')
     ap.add_argument('--threshold', type=float, default=0.5, help='termination probability that ends an episode')
+    ap.add_argument('--stride1', action='store_true',
+                    help='also the H steps of stride-1 imagination (one imagine per step, the first frame kept, '
+                         'the plan re-expressed from each reached pose) against the recorded future: stride1.csv')
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -528,6 +568,19 @@ def main(argv=None) -> int:
           f'{cfg.image_width}x{cfg.image_height}; shift = left future vs right future (+ = correct)')
     print(format_table(fid, ctl))
     print(f'wrote {out / "fidelity.csv"}, {out / "controllability.csv"}, case_*.png')
+    if args.stride1:
+        rows = []
+        for name, m in models:
+            per = _per_step(_imagine_stride1(m, data['frames'][:, :n_ctx], data['trajectory'], args.seed, args.batch),
+                            data['frames'][:, n_ctx:])
+            for k in range(cfg.horizon):
+                rows.append({'model': name, 'step': k + 1, 'psnr_db': round(float(per['psnr'][:, k].mean()), 4),
+                             'ssim': round(float(per['ssim'][:, k].mean()), 4), 'n_clips': len(per['psnr'])})
+        _write_csv(out / 'stride1.csv', rows)
+        print('stride-1 imagination (one imagine per step, first frame kept), PSNR dB / SSIM per step:')
+        for name, _m in models:
+            print(f'{name:14s} ' + ' '.join(f"{r['psnr_db']:6.2f}/{r['ssim']:.3f}" for r in rows if r['model'] == name))
+        print(f'wrote {out / "stride1.csv"}')
     if args.bags:
         for name, m in models:
             if getattr(m, 'termination_head', None) is not None:
