@@ -370,6 +370,16 @@ def write_topdown(client, args, roads: dict, path: Path, result, wait: float = 1
           f'instants kept of {received} received)', flush=True)
 
 
+
+def _stopped(client, cause: str = '') -> tuple[object, int]:
+    """A stop by SIGINT / SIGTERM: the episode cut short (kept as 'stopped'), the one stop line
+    and the exit code 128 + signal."""
+    partial = client.partial_result('stopped')
+    so_far = '' if partial is None else (f' (episode so far: RC {100 * partial.route_completion:.1f}%, '
+                                         f'return {partial.episode_return:.2f}, {partial.steps} ticks)')
+    print(stop_line('drive', so_far + (f' [{cause}]' if cause else '')), file=sys.stderr, flush=True)
+    return partial, exit_code(stop_signal() or signal.SIGINT)
+
 def write_imagined(client, args, run_dir: Path, result) -> None:
     """``imagined.png`` / ``imagined.json`` of --imagine, through the diffdreamer node; a failure of
     the picture (not of a node) is reported and costs the run nothing else."""
@@ -498,11 +508,7 @@ def main(argv=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         # Ctrl-C / SIGTERM: rclpy's signal handler shuts the context down, so a spin raises
         # ExternalShutdownException or the entry point's StopSignal; both are a normal stop.
-        partial = client.partial_result('stopped')
-        so_far = '' if partial is None else (f' (episode so far: RC {100 * partial.route_completion:.1f}%, '
-                                             f'return {partial.episode_return:.2f}, {partial.steps} ticks)')
-        print(stop_line('drive', so_far), file=sys.stderr, flush=True)
-        code = exit_code(stop_signal() or signal.SIGINT)
+        partial, code = _stopped(client)
     except LockstepStall as exc:
         partial = client.partial_result('stalled')
         print(f'drive: {exc}', file=sys.stderr, flush=True)
@@ -512,8 +518,14 @@ def main(argv=None) -> int:
         print(f'drive: {exc}', file=sys.stderr, flush=True)
         code = 1
     except (GraphTimeout, TimeoutError, RuntimeError) as exc:
-        print(f'drive: {exc}', file=sys.stderr)
-        code = 1
+        if stop_signal() is not None:
+            # the signal came while rclpy was inside a pybind11 call: the entry point's StopSignal,
+            # raised there, comes out as pybind11's RuntimeError ("Unable to convert call
+            # argument ..."); it is the same stop
+            partial, code = _stopped(client, f'{type(exc).__name__} on the way down: {exc}')
+        else:
+            print(f'drive: {exc}', file=sys.stderr)
+            code = 1
     finally:
         client.destroy_node()
         rclpy.try_shutdown()
