@@ -221,3 +221,20 @@ def load_any(path: str | os.PathLike, state_encoder=None, map_location='cpu'):
 def model_for_config(config: WorldModelConfig):
     """A fresh (random-init) world model for a config: LatentWorldModel for space 'latent', else DiffDreamer."""
     return model_class('latent' if config.space == 'latent' else 'diffdreamer')(config)
+
+
+def shipped_model_file(relative: str | os.PathLike) -> Path:
+    """A model file shipped with the package (``models/<name>.pt``): the installed share folder's,
+    else the source tree's (a plain checkout without the ament index). The path is returned even
+    where no file is (the caller reports it)."""
+    candidates = []
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            candidates.append(Path(get_package_share_directory('i2d_world_model')) / relative)
+        except PackageNotFoundError:
+            pass
+    except ImportError:
+        pass
+    candidates.append(Path(__file__).resolve().parents[1] / relative)
+    return next((c for c in candidates if c.is_file()), candidates[0])

@@ -59,7 +59,7 @@ from i2d_interfaces.srv import ImagineFutures
 from i2d_policy.actions import path_to_waypoints
 
 from . import config as C
-from .checkpoint import CheckpointError, model_for_config, stored_kind
+from .checkpoint import CheckpointError, model_for_config, shipped_model_file, stored_kind
 from .latent_world_model import LatentWorldModel
 from .world_model import DiffDreamer
 
@@ -73,20 +73,7 @@ def shipped_checkpoint() -> Path:
     """The world model the node serves by default: the installed share folder's
     ``models/diffdreamer_default.pt``, else the source tree's (a plain checkout without the ament
     index). The path is returned even where no file is (the caller reports it)."""
-    candidates = []
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-        try:
-            candidates.append(Path(get_package_share_directory('i2d_world_model')) / SHIPPED_MODEL)
-        except PackageNotFoundError:
-            pass
-    except ImportError:
-        pass
-    candidates.append(Path(__file__).resolve().parents[1] / SHIPPED_MODEL)
-    for c in candidates:
-        if c.is_file():
-            return c
-    return candidates[0]
+    return shipped_model_file(SHIPPED_MODEL)
 
 
 class WorldModelSetupError(ValueError):

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .checkpoint import shipped_model_file
 from .config import WorldModelConfig, latent
 from .edm import Denoiser, sample, sample_training_sigma
 from .frame_autoencoder import FrameAutoencoder
@@ -280,17 +281,7 @@ SHIPPED_LATENT_MODEL = Path('models') / 'latent_default.pt'
 def shipped_latent_checkpoint() -> Path:
     """The installed share folder's ``models/latent_default.pt``, else the source tree's (returned
     even where no file is; the caller reports it)."""
-    candidates = []
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-        try:
-            candidates.append(Path(get_package_share_directory('i2d_world_model')) / SHIPPED_LATENT_MODEL)
-        except PackageNotFoundError:
-            pass
-    except ImportError:
-        pass
-    candidates.append(Path(__file__).resolve().parents[1] / SHIPPED_LATENT_MODEL)
-    return next((c for c in candidates if c.is_file()), candidates[0])
+    return shipped_model_file(SHIPPED_LATENT_MODEL)
 
 
 def load_shipped_latent_model(map_location='cpu') -> LatentWorldModel:
