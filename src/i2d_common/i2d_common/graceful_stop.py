@@ -116,11 +116,9 @@ def run_entry(prog: str, fn: Callable[[], object]) -> object:
             if not stopped and _State.signal is None:
                 raise  # a failure of its own: the traceback belongs to it
             sig = _State.signal if _State.signal is not None else getattr(exc, 'signum', signal.SIGINT)
-            detail = ''
-            if not stopped:  # an error the stop caused (e.g. a call on the shut-down context)
-                first = (str(exc).splitlines() or [''])[0]
-                detail = f' ({type(exc).__name__} on the way down: {first})'
-            print(stop_line(prog, detail, sig), file=sys.stderr, flush=True)
+            # an error the stop caused (a call on the shut-down context, a signal inside a
+            # pybind11 call) is the stop: the same one line
+            print(stop_line(prog, '', sig), file=sys.stderr, flush=True)
             return exit_code(sig)
         if _State.signal is not None:  # it stopped itself (and said so): the code says why
             return exit_code(_State.signal)

@@ -56,8 +56,11 @@ def _spin(make_node, args, executor: str, num_threads: int, prog: str) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         print(stop_line(prog), file=sys.stderr, flush=True)
     except Exception as exc:  # a node that cannot start says why and exits non-zero
-        if stop_signal() is not None:  # an error the stop caused (a call on the shut-down context)
-            print(stop_line(prog, f' ({type(exc).__name__} on the way down)'), file=sys.stderr, flush=True)
+        if stop_signal() is not None:
+            # An error the stop caused (a call on the shut-down context, or the signal landing
+            # inside an rclpy pybind11 call, which comes out as RuntimeError 'Unable to convert
+            # call argument'): it is the stop, and is reported as one (the same one line).
+            print(stop_line(prog), file=sys.stderr, flush=True)
             return code
         print(f'[{getattr(node, "get_name", lambda: "node")()}] fatal: {exc}', file=sys.stderr)
         code = 1
