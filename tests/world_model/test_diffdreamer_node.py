@@ -290,3 +290,39 @@ def test_precision_auto_follows_the_cpu():
 
     assert resolve_precision('auto', torch.device('cpu')) == ('bf16' if cpu_supports_bf16() else 'fp32')
     assert resolve_precision('fp32', torch.device('cpu')) == 'fp32'
+
+
+def test_serves_the_shipped_latent_model_over_the_service(ros_context):
+    """checkpoint:= the shipped latent model (latent_default.pt, the one Algorithm 1's cpu preset
+    imagines with): a request through the service answers H frames of its size, seeded; drive
+    --imagine reads its config (drive.world_model_config takes any kind)."""
+    from i2d_bringup.drive import world_model_config
+    from i2d_world_model.checkpoint import shipped_model_file
+    from i2d_world_model.diffdreamer_node import SERVICE, DiffDreamerNode
+
+    path = shipped_model_file('models/latent_default.pt')
+    cfg = world_model_config(path)
+    assert cfg.space == 'latent'
+    node = DiffDreamerNode(context=ros_context, parameter_overrides=_params(checkpoint=str(path), device='cpu',
+                                                                           warmup=0, threads=1))
+    peer = Node('imagine_client', context=ros_context)
+    client = peer.create_client(ImagineFutures, SERVICE)
+    ex = MultiThreadedExecutor(num_threads=2, context=ros_context)
+    ex.add_node(node)
+    ex.add_node(peer)
+    try:
+        assert client.wait_for_service(timeout_sec=20)
+        size = (cfg.image_height, cfg.image_width)
+        req = _request(context=_context(n=cfg.context_frames, size=size), path=_path(n=cfg.horizon), seed=5)
+        r1, r2 = _call((ex, client), req), _call((ex, client), req)
+        assert r1.success, r1.message
+        assert len(r1.frames) == cfg.horizon and len(r1.rewards) == cfg.horizon
+        assert all((m.height, m.width) == size for m in r1.frames)
+        assert all(math.isfinite(r) for r in r1.rewards)
+        a = np.stack([image_to_numpy(m, 'rgb8', size) for m in r1.frames])
+        b = np.stack([image_to_numpy(m, 'rgb8', size) for m in r2.frames])
+        assert np.array_equal(a, b)   # the same seed, the same futures
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        peer.destroy_node()

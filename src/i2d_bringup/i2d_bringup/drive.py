@@ -220,14 +220,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 def world_model_config(path: Path | None):
     """The WorldModelConfig of the world model --imagine serves (``path``, else the shipped one the
     diffdreamer node loads by default), read as the node reads it (torch.load(weights_only=True))."""
-    from i2d_world_model.checkpoint import read_checkpoint
+    from i2d_world_model.checkpoint import read_checkpoint, stored_kind
     from i2d_world_model.diffdreamer_node import shipped_checkpoint
 
     where = Path(path) if path is not None else shipped_checkpoint()
     if not where.is_file():
         raise FileNotFoundError(f'world model {where} not found' + (
             '' if path is not None else ' (the shipped one: run `make setup`, or give --world-model PATH)'))
-    return read_checkpoint(where, 'diffdreamer')['config']
+    return read_checkpoint(where, stored_kind(where))['config']   # any kind the node serves (the latent one too)
 
 
 def planner_spec(args) -> NodeSpec:

@@ -422,19 +422,28 @@ def paper() -> I2DConfig:
 
 
 def cpu() -> I2DConfig:
-    """A run this project's 2-core CPU finishes in a few hours (docs/algorithm1.md): 4 iterations of
-    1000 online steps, a 300-step warm start and 100 world-model steps per iteration (default preset,
-    64 x 64), 8 PPO iterations of 8 x 16 imagined steps per iteration; the DPA of train_dpa's e2e
-    preset (P = 3, K = 10); an evaluation of 8 episodes after every iteration."""
-    scenarios = ('day_straight', 'test_traffic')
+    """A run this project's 2-core CPU finishes in about 1.5 hours (docs/algorithm1.md): 4 iterations
+    of 1000 online steps over the ten paper scenarios, the latent world model (preset `latent`,
+    latent_world_model.py: imagination ~5x the simulator's policy steps/s, where the pixel
+    DiffDreamer is 10x slower than the simulator) warm-started from the shipped
+    ``latent_default.pt`` (trained on 3 814 recorded rule-planner frames: count them as online
+    experience when comparing), 200 world-model steps on the first data and 100 per iteration after,
+    48 PPO iterations of 8 x 16 imagined steps (6 144) per iteration; the DPA of train_dpa's e2e
+    preset (P = 3, K = 10); the yardstick's evaluation (ten paper scenarios, seed 1, 4 episodes)
+    after every iteration."""
+    from i2d_sim_bridge.scenarios import PAPER_SCENARIOS
+    from i2d_world_model.checkpoint import shipped_model_file
+
+    scenarios = tuple(PAPER_SCENARIOS)
     dpa = _dpa_for_imagination(64, 3, scenarios)
-    dpa.run = dataclasses.replace(dpa.run, threads=2)   # imagination is the world model's inference
+    dpa.run = dataclasses.replace(dpa.run, threads=2)
     return I2DConfig(
-        budget=BudgetConfig(total_online=4000, rollout_online=1000, world_ws=300, world=100, policy=8,
+        budget=BudgetConfig(total_online=4000, rollout_online=1000, world_ws=200, world=100, policy=48,
                             policy_after_online=0),
         collect=CollectConfig(scenarios=scenarios),
-        world_model=WorldModelStageConfig(preset='default', batch_size=8, warmup_steps=20, threads=2,
-                                          eval_every=100, ckpt_every=25),
+        world_model=WorldModelStageConfig(preset='latent', model='latent', batch_size=16, warmup_steps=20, threads=2,
+                                          eval_every=100, ckpt_every=25,
+                                          init_from=str(shipped_model_file('models/latent_default.pt'))),
         dpa=dpa, imagination=ImaginationConfig(episode_length=16),
         evaluate=EvalStageConfig(every=1, scenarios=scenarios, seeds=(1,), episodes=4, envs=4),
         run=RunConfig(out_dir='runs/i2d-cpu', keep_every=1))
