@@ -133,6 +133,39 @@ def test_the_termination_head_ends_episodes_as_terminated(contexts):
     assert not any(t.any() for t, _ in flags) and not flags[0][1].any() and flags[1][1].all()
 
 
+def test_sampled_terminations_end_episodes_at_the_calibrated_rate_and_resume_exactly(contexts, tmp_path):
+    """termination 'sample': a step ends its episode with the head's calibrated probability
+    (odds / w), drawn from a seeded generator that get_state / set_state carry."""
+    from i2d_world_model.termination_head import calibrated_probability
+
+    model = tiny_model(logit=0.0)                     # head output 0.5 everywhere
+    w = model.config.loss.termination_pos_weight
+    p = float(calibrated_probability(torch.tensor(0.5), w))   # 1 / (1 + w)
+    n, steps = 64, 40
+    cfg = ImaginationEnvConfig(episode_length=1000, termination='sample')
+    env = ImaginationPolicyEnv(model, contexts, n, DEFAULT_ACTION_SPACE, cfg)
+    env.reset(3)
+    ends = sum(int(env.step(bins(k, n))[2].sum()) for k in range(steps))
+    expected, sd = n * steps * p, (n * steps * p * (1 - p)) ** 0.5
+    assert abs(ends - expected) < 5 * sd, (ends, expected)   # binomial: 5 standard deviations
+    threshold = ImaginationPolicyEnv(model, contexts, n, DEFAULT_ACTION_SPACE,
+                                     ImaginationEnvConfig(episode_length=1000))   # 0.5 >= 0.5: every step
+    threshold.reset(3)
+    assert threshold.step(bins(0, n))[2].all()
+    # the draws are part of the state: a restored env continues exactly (calibrated p = 1/2 here)
+    model = tiny_model(logit=math.log(w))
+    a = ImaginationPolicyEnv(model, contexts, 3, DEFAULT_ACTION_SPACE, cfg)
+    a.reset(5)
+    _rollout(a, range(2))
+    torch.save(a.get_state(), tmp_path / 'state.pt')
+    b = ImaginationPolicyEnv(model, contexts, 3, DEFAULT_ACTION_SPACE, cfg)
+    b.set_state(torch.load(tmp_path / 'state.pt', weights_only=True))
+    rest_a, rest_b = _rollout(a, range(2, 8)), _rollout(b, range(2, 8))
+    assert _same(rest_a, rest_b) and 0 < sum(int(r[2].sum()) for r in rest_a) < 18
+    with pytest.raises(ValueError, match="'threshold' or 'sample'"):
+        ImaginationEnvConfig(termination='always')
+
+
 def _rollout(env, seeds):
     out = []
     for s in seeds:

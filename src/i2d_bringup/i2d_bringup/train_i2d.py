@@ -248,11 +248,16 @@ class ImaginationConfig:
     (make_imagination_env)."""
     sampler_steps: int = 0
     """Denoising steps per imagined step (0 = the world model's own setting)."""
+    termination: str = 'threshold'
+    """'threshold' (termination_threshold above) or 'sample': an imagined step ends its episode with
+    the head's calibrated probability (ImaginationEnvConfig.termination)."""
 
     def check(self) -> None:
         if self.episode_length < 1 or not 0.0 < self.termination_threshold <= 1.0 or self.sampler_steps < 0:
             raise ValueError('imagination.episode_length must be >= 1, termination_threshold in (0, 1], '
                              'sampler_steps >= 0')
+        if self.termination not in ('threshold', 'sample'):
+            raise ValueError(f"imagination.termination must be 'threshold' or 'sample', got {self.termination!r}")
 
 
 @dataclass
@@ -427,8 +432,9 @@ def cpu() -> I2DConfig:
     latent_world_model.py: imagination ~5x the simulator's policy steps/s, where the pixel
     DiffDreamer is 10x slower than the simulator) warm-started from the shipped
     ``latent_default.pt`` (trained on 3 814 recorded rule-planner frames: count them as online
-    experience when comparing), 200 world-model steps on the first data and 100 per iteration after,
-    48 PPO iterations of 8 x 16 imagined steps (6 144) per iteration; the DPA of train_dpa's e2e
+    experience when comparing), 400 world-model steps on the first data and 300 per iteration after,
+    128 PPO iterations of 8 x 16 imagined steps (16 384) per iteration, imagined episodes ended with
+    the termination head's calibrated probability (imagination.termination 'sample'); the DPA of train_dpa's e2e
     preset (P = 3, K = 10); the yardstick's evaluation (ten paper scenarios, seed 1, 4 episodes)
     after every iteration."""
     from i2d_sim_bridge.scenarios import PAPER_SCENARIOS
@@ -438,13 +444,13 @@ def cpu() -> I2DConfig:
     dpa = _dpa_for_imagination(64, 3, scenarios)
     dpa.run = dataclasses.replace(dpa.run, threads=2)
     return I2DConfig(
-        budget=BudgetConfig(total_online=4000, rollout_online=1000, world_ws=200, world=100, policy=48,
+        budget=BudgetConfig(total_online=4000, rollout_online=1000, world_ws=400, world=300, policy=128,
                             policy_after_online=0),
         collect=CollectConfig(scenarios=scenarios),
         world_model=WorldModelStageConfig(preset='latent', model='latent', batch_size=16, warmup_steps=20, threads=2,
                                           eval_every=100, ckpt_every=25,
                                           init_from=str(shipped_model_file('models/latent_default.pt'))),
-        dpa=dpa, imagination=ImaginationConfig(episode_length=16),
+        dpa=dpa, imagination=ImaginationConfig(episode_length=16, termination='sample'),
         evaluate=EvalStageConfig(every=1, scenarios=scenarios, seeds=(1,), episodes=4, envs=4),
         run=RunConfig(out_dir='runs/i2d-cpu', keep_every=1))
 
@@ -1126,7 +1132,8 @@ def make_imagination_env(model, bags: Path, n_envs: int, context_length: int, ac
                               pad_start=True)
     threshold = head_threshold(cfg.termination_threshold, wm.loss.termination_pos_weight)
     env_cfg = ImaginationEnvConfig(episode_length=cfg.episode_length, termination_threshold=threshold,
-                                   ticks_per_policy_step=ticks_per_policy_step, sampler_steps=cfg.sampler_steps or None)
+                                   ticks_per_policy_step=ticks_per_policy_step, sampler_steps=cfg.sampler_steps or None,
+                                   termination=cfg.termination)
     return ImaginationPolicyEnv(model, contexts, n_envs, action_space, env_cfg, context_length=context_length,
                                 image_size=(wm.image_height, wm.image_width), rank=rank)
 

@@ -21,7 +21,8 @@ cannot tell imagination from the simulator:
   along it (`ImaginationEnv`, stride 1, as the paper trains the DPA) and the first one slides into
   the window of the P+1 most recent frames. Reward: the reward head's prediction for that step.
 - Ends: `terminated` where the termination head (termination_head.py) gives the step a probability
-  >= `termination_threshold` (the recorded episodes terminate on collision or off-road: no
+  >= `termination_threshold` (or, with `termination='sample'`, with the head's calibrated
+  probability, drawn from a third seeded generator) (the recorded episodes terminate on collision or off-road: no
   bootstrap). The threshold applies to the head's sigmoid as trained: with a BCE pos_weight w
   (config.loss.termination_pos_weight) that is the probability under classes reweighted by w, not
   the calibrated one (`termination_head.calibrated_probability`); a caller who wants a calibrated
@@ -47,7 +48,7 @@ cannot tell imagination from the simulator:
 - Determinism: `reset(seed)` seeds two torch.Generators, one for the contexts (CPU) and one for the
   sampler noise (the model's device), from (seed, rank); the same bins then give the same
   observations, rewards and ends. `get_state` / `set_state` snapshot the whole state as tensors
-  and ints (the window, counters, both generators' states; torch.load(weights_only=True) safe),
+  and ints (the window, counters, the generators' states; torch.load(weights_only=True) safe),
   and a restored env continues exactly.
 
 Dependency direction: the module does not import i2d_policy; the action space is passed in (any
@@ -71,6 +72,7 @@ from i2d_sim_bridge.metrics import EpisodeResult
 
 from .dataset import BagClipDataset
 from .imagination_env import ImaginationEnv, ImaginingModel
+from .termination_head import calibrated_probability
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +101,14 @@ class ImaginationEnvConfig:
     Imagined frames drift from what a simulator would show as the episode goes on; DIAMOND trains
     its agent on 15-step imagined rollouts."""
     termination_threshold: float = 0.5
-    """A step terminates its episode where the termination head's probability is >= this."""
+    """termination 'threshold': a step terminates its episode where the termination head's
+    probability is >= this."""
+    termination: str = 'threshold'
+    """'threshold' (above) or 'sample': a step terminates with the head's calibrated probability
+    (``termination_head.calibrated_probability``, odds / w), drawn from the env's own generator, so
+    that imagined episodes end as often as the head predicts (an expected count, not a decision on
+    a threshold that a head rarely clears when terminations are rare; DreamerV3 weights imagined
+    steps by its continue probability instead)."""
     ticks_per_policy_step: int = 10
     """Simulator ticks one policy step stands for (EnvConfig.ticks_per_policy_step): what
     info['ticks'] and EpisodeResult.steps count."""
@@ -111,6 +120,8 @@ class ImaginationEnvConfig:
             raise ValueError(f'episode_length must be >= 1, got {self.episode_length}')
         if not 0.0 < self.termination_threshold <= 1.0:
             raise ValueError(f'termination_threshold must lie in (0, 1], got {self.termination_threshold}')
+        if self.termination not in ('threshold', 'sample'):
+            raise ValueError(f"termination must be 'threshold' or 'sample', got {self.termination!r}")
         if self.ticks_per_policy_step < 1:
             raise ValueError(f'ticks_per_policy_step must be >= 1, got {self.ticks_per_policy_step}')
         if self.sampler_steps is not None and self.sampler_steps < 1:
@@ -177,6 +188,7 @@ class ImaginationPolicyEnv:
         self._imagination = ImaginationEnv(model, stride=1, n_steps=self.config.sampler_steps)
         self._seed = 0
         self._context_gen = torch.Generator()
+        self._end_gen = torch.Generator()   # termination 'sample': its draws
         self._t = [0] * self.n_envs
         self._return = [0.0] * self.n_envs
         self._context = [0] * self.n_envs
@@ -221,6 +233,7 @@ class ImaginationPolicyEnv:
         if seed is not None:
             self._seed = int(seed)
         self._context_gen = torch.Generator().manual_seed(_derived_seed(self._seed, self.rank, 0))
+        self._end_gen = torch.Generator().manual_seed(_derived_seed(self._seed, self.rank, 2))
         self._context = [self._draw_context() for _ in range(self.n_envs)]
         window = torch.stack([self._context_frames(k) for k in self._context])
         self._imagination.reset(window, seed=_derived_seed(self._seed, self.rank, 1))
@@ -265,8 +278,13 @@ class ImaginationPolicyEnv:
         reward = reward.float().cpu()
         probs = inner.get('terminations') if self.has_termination_head else None
         prob = probs[:, 0].float().cpu() if probs is not None else torch.full((n,), math.nan)
-        terminated = (prob >= self.config.termination_threshold) if probs is not None \
-            else torch.zeros(n, dtype=torch.bool)
+        if probs is None:
+            terminated = torch.zeros(n, dtype=torch.bool)
+        elif self.config.termination == 'sample':
+            p_end = calibrated_probability(prob, self.model.config.loss.termination_pos_weight).float()
+            terminated = torch.rand(n, generator=self._end_gen) < p_end
+        else:
+            terminated = prob >= self.config.termination_threshold
         final_obs = torch.zeros((n, *self.obs_shape), dtype=torch.uint8)
         truncated = torch.zeros(n, dtype=torch.bool)
         episodes: list[EpisodeResult | None] = [None] * n
@@ -297,14 +315,14 @@ class ImaginationPolicyEnv:
     # -------------------------------------------------------------- snapshots
     def get_state(self) -> dict[str, Any]:
         """The whole state as tensors and ints (torch.load(weights_only=True) safe): the world
-        model's window, the per-sub-env counters, both generators' states."""
+        model's window, the per-sub-env counters, the generators' states."""
         if self._imagination.window is None:
             raise RuntimeError('call reset() before get_state()')
         return {'kind': 'imagination', 'seed': self._seed, 'rank': self.rank, 'n_envs': self.n_envs,
                 'n_contexts': len(self.contexts), 'window': self._imagination.window.detach().cpu().clone(),
                 't': list(self._t), 'returns': list(self._return), 'contexts': list(self._context),
                 'episodes': list(self._episode), 'context_rng': self._context_gen.get_state(),
-                'noise_rng': self._imagination.generator.get_state(),
+                'noise_rng': self._imagination.generator.get_state(), 'end_rng': self._end_gen.get_state(),
                 **({'latents': self._imagination.latents.detach().cpu().clone()}
                    if self._imagination.latents is not None else {})}
 
@@ -332,6 +350,9 @@ class ImaginationPolicyEnv:
         self._imagination.generator.set_state(state['noise_rng'])
         self._context_gen = torch.Generator()
         self._context_gen.set_state(state['context_rng'])
+        self._end_gen = torch.Generator()
+        if 'end_rng' in state:   # absent in states written before termination 'sample' existed
+            self._end_gen.set_state(state['end_rng'])
         self._t = [int(v) for v in state['t']]
         self._return = [float(v) for v in state['returns']]
         self._context = [int(v) for v in state['contexts']]
