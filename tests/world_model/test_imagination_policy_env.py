@@ -162,7 +162,12 @@ def test_sampled_terminations_end_episodes_at_the_calibrated_rate_and_resume_exa
     b.set_state(torch.load(tmp_path / 'state.pt', weights_only=True))
     rest_a, rest_b = _rollout(a, range(2, 8)), _rollout(b, range(2, 8))
     assert _same(rest_a, rest_b) and 0 < sum(int(r[2].sum()) for r in rest_a) < 18
-    with pytest.raises(ValueError, match="'threshold' or 'sample'"):
+    head = ImaginationPolicyEnv(tiny_model(logit=0.0), contexts, n, DEFAULT_ACTION_SPACE,
+                                ImaginationEnvConfig(episode_length=1000, termination='sample_head'))
+    head.reset(3)
+    ends = sum(int(head.step(bins(k, n))[2].sum()) for k in range(4))   # the head's own 0.5
+    assert abs(ends - 0.5 * n * 4) < 5 * (0.25 * n * 4) ** 0.5, ends
+    with pytest.raises(ValueError, match='termination must be one of'):
         ImaginationEnvConfig(termination='always')
 
 

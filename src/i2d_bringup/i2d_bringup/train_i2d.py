@@ -249,15 +249,18 @@ class ImaginationConfig:
     sampler_steps: int = 0
     """Denoising steps per imagined step (0 = the world model's own setting)."""
     termination: str = 'threshold'
-    """'threshold' (termination_threshold above) or 'sample': an imagined step ends its episode with
-    the head's calibrated probability (ImaginationEnvConfig.termination)."""
+    """'threshold' (termination_threshold above), 'sample' (an imagined step ends its episode with
+    the head's calibrated probability) or 'sample_head' (with the head's output as trained:
+    pessimistic, w times the calibrated odds): ImaginationEnvConfig.termination."""
 
     def check(self) -> None:
         if self.episode_length < 1 or not 0.0 < self.termination_threshold <= 1.0 or self.sampler_steps < 0:
             raise ValueError('imagination.episode_length must be >= 1, termination_threshold in (0, 1], '
                              'sampler_steps >= 0')
-        if self.termination not in ('threshold', 'sample'):
-            raise ValueError(f"imagination.termination must be 'threshold' or 'sample', got {self.termination!r}")
+        from i2d_world_model.imagination_policy_env import TERMINATION_MODES
+
+        if self.termination not in TERMINATION_MODES:
+            raise ValueError(f'imagination.termination must be one of {TERMINATION_MODES}, got {self.termination!r}')
 
 
 @dataclass
@@ -434,7 +437,8 @@ def cpu() -> I2DConfig:
     ``latent_default.pt`` (trained on 3 814 recorded rule-planner frames: count them as online
     experience when comparing), 400 world-model steps on the first data and 300 per iteration after,
     128 PPO iterations of 8 x 16 imagined steps (16 384) per iteration, imagined episodes ended with
-    the termination head's calibrated probability (imagination.termination 'sample'); the DPA of train_dpa's e2e
+    the termination head's output as trained (imagination.termination 'sample_head': the calibrated
+    probability ended them 3-6x less often than the recorded episodes ended, docs/results.md); the DPA of train_dpa's e2e
     preset (P = 3, K = 10); the yardstick's evaluation (ten paper scenarios, seed 1, 4 episodes)
     after every iteration."""
     from i2d_sim_bridge.scenarios import PAPER_SCENARIOS
@@ -450,7 +454,7 @@ def cpu() -> I2DConfig:
         world_model=WorldModelStageConfig(preset='latent', model='latent', batch_size=16, warmup_steps=20, threads=2,
                                           eval_every=100, ckpt_every=25,
                                           init_from=str(shipped_model_file('models/latent_default.pt'))),
-        dpa=dpa, imagination=ImaginationConfig(episode_length=16, termination='sample'),
+        dpa=dpa, imagination=ImaginationConfig(episode_length=16, termination='sample_head'),
         evaluate=EvalStageConfig(every=1, scenarios=scenarios, seeds=(1,), episodes=4, envs=4),
         run=RunConfig(out_dir='runs/i2d-cpu', keep_every=1))
 

@@ -108,7 +108,10 @@ class ImaginationEnvConfig:
     (``termination_head.calibrated_probability``, odds / w), drawn from the env's own generator, so
     that imagined episodes end as often as the head predicts (an expected count, not a decision on
     a threshold that a head rarely clears when terminations are rare; DreamerV3 weights imagined
-    steps by its continue probability instead)."""
+    steps by its continue probability instead); 'sample_head': drawn with the head's output as
+    trained, the probability under classes balanced by w (w times the calibrated odds: more
+    imagined ends, a pessimistic imagination; measured in docs/results.md, where the calibrated
+    probability ended imagined episodes 3-6x less often than the recorded ones ended)."""
     ticks_per_policy_step: int = 10
     """Simulator ticks one policy step stands for (EnvConfig.ticks_per_policy_step): what
     info['ticks'] and EpisodeResult.steps count."""
@@ -120,12 +123,16 @@ class ImaginationEnvConfig:
             raise ValueError(f'episode_length must be >= 1, got {self.episode_length}')
         if not 0.0 < self.termination_threshold <= 1.0:
             raise ValueError(f'termination_threshold must lie in (0, 1], got {self.termination_threshold}')
-        if self.termination not in ('threshold', 'sample'):
-            raise ValueError(f"termination must be 'threshold' or 'sample', got {self.termination!r}")
+        if self.termination not in TERMINATION_MODES:
+            raise ValueError(f"termination must be one of {TERMINATION_MODES}, got {self.termination!r}")
         if self.ticks_per_policy_step < 1:
             raise ValueError(f'ticks_per_policy_step must be >= 1, got {self.ticks_per_policy_step}')
         if self.sampler_steps is not None and self.sampler_steps < 1:
             raise ValueError(f'sampler_steps must be >= 1 or None, got {self.sampler_steps}')
+
+
+TERMINATION_MODES = ('threshold', 'sample', 'sample_head')
+"""How an imagined step's end is decided from the termination head (ImaginationEnvConfig.termination)."""
 
 
 def _derived_seed(seed: int, rank: int, stream: int) -> int:
@@ -280,8 +287,9 @@ class ImaginationPolicyEnv:
         prob = probs[:, 0].float().cpu() if probs is not None else torch.full((n,), math.nan)
         if probs is None:
             terminated = torch.zeros(n, dtype=torch.bool)
-        elif self.config.termination == 'sample':
-            p_end = calibrated_probability(prob, self.model.config.loss.termination_pos_weight).float()
+        elif self.config.termination in ('sample', 'sample_head'):
+            p_end = calibrated_probability(prob, self.model.config.loss.termination_pos_weight).float() \
+                if self.config.termination == 'sample' else prob
             terminated = torch.rand(n, generator=self._end_gen) < p_end
         else:
             terminated = prob >= self.config.termination_threshold
