@@ -291,6 +291,16 @@ def test_train_world_model_latent_needs_an_autoencoder_trains_and_resumes(bag, t
     assert T.main(common + ['--out', str(out), '--steps', '5', '--resume', '--future-frames', 'direct']) == 0
     assert load_any(out / 'model.pt').checkpoint_extra['step'] == 5
     assert 'latents of the recorded frames encoded' in capsys.readouterr().out
+    # --init-from with --autoencoder: the checkpoint's weights, the other autoencoder (frozen)
+    other, _ = train_autoencoder(frames_of(4, 4).flatten(0, 1), cfg, minutes=0, steps=7, batch=4, seed=1,
+                                 log=lambda s: None)
+    save_autoencoder(tmp_path / 'ae2.pt', other)
+    warm = tmp_path / 'warm'
+    assert T.main(common + ['--out', str(warm), '--steps', '1', '--init-from', str(out / 'model.pt'),
+                            '--autoencoder', str(tmp_path / 'ae2.pt'), '--future-frames', 'direct']) == 0
+    got = load_any(warm / 'model.pt').autoencoder.state_dict()
+    assert all(torch.equal(v, got[k]) for k, v in other.state_dict().items())
+    assert not all(torch.equal(v, got[k]) for k, v in ae.state_dict().items())
 
 
 def test_bench_imagination_reports_both_sides_in_one_run(bag, tmp_path):

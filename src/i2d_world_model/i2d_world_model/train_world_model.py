@@ -82,8 +82,10 @@ class Args:
     """--model latent: 'rollout' / 'direct' (config.future_frames: frames k > 1 from the imagined ones
     before them, or from the context and the pose at k, trained on offsets 1..H); 'preset' = the preset's."""
     autoencoder: str = ''
-    """--model latent, fresh runs: the frame autoencoder (frame_autoencoder.py's autoencoder.pt) whose
-    frozen weights the model takes (its config must match the preset's config.latent)."""
+    """--model latent: the frame autoencoder (frame_autoencoder.py's autoencoder.pt) whose frozen
+    weights the model takes (its config must match the preset's config.latent): needed by a fresh
+    run; with --init-from, it replaces the initialising checkpoint's (the warm start of a model
+    whose autoencoder was fine-tuned on more looks, docs/results.md)."""
     cache_dir: str = ''
     """Per-bag .npz cache folder ('' = <bags>/.wm_cache)."""
     batch_size: int = 8
@@ -436,6 +438,16 @@ def main(argv=None) -> int:
         return _train(args, stop_request)
 
 
+def _take_autoencoder(model, path: str, cfg, say) -> None:
+    """The latent model takes the frozen weights of the frame autoencoder at ``path``."""
+    from .frame_autoencoder import load_autoencoder
+    ae = load_autoencoder(path)
+    if ae.cfg != cfg.latent:
+        raise SystemExit(f'train_world_model: --autoencoder {path} has config {ae.cfg}, the preset {cfg.latent}')
+    model.autoencoder.load_state_dict(ae.state_dict())
+    say(f'frame autoencoder from {path} (frozen)')
+
+
 def _train(args: Args, stop_request) -> int:
     world = int(os.environ.get('WORLD_SIZE', '1'))
     rank = int(os.environ.get('RANK', '0'))
@@ -544,19 +556,15 @@ def _train(args: Args, stop_request) -> int:
         added = model.parts_added_on_load
         fresh_termination_head = 'termination head' in added
         say(f'weights initialised from {args.init_from}' + (f' (new: {", ".join(added)})' if added else ''))
+        if args.model == 'latent' and args.autoencoder:
+            _take_autoencoder(model, args.autoencoder, cfg, say)
         torch.manual_seed(args.seed + 1000 * rank)
     else:
         if args.model == 'latent':
             if not args.autoencoder:
                 raise SystemExit('train_world_model: --model latent needs --autoencoder (frame_autoencoder.py) '
                                  'for a fresh run')
-            from .frame_autoencoder import load_autoencoder
-            ae = load_autoencoder(args.autoencoder)
-            if ae.cfg != cfg.latent:
-                raise SystemExit(f'train_world_model: --autoencoder {args.autoencoder} has config {ae.cfg}, '
-                                 f'the preset {cfg.latent}')
-            model.autoencoder.load_state_dict(ae.state_dict())
-            say(f'frame autoencoder from {args.autoencoder} (frozen)')
+            _take_autoencoder(model, args.autoencoder, cfg, say)
         if args.reward_bias_init:
             r_mean = float(np.mean([train.steps[b].rewards[t:t + cfg.horizon] for b, t in train.index]))
             last = [m for m in model.reward_head.mlp.modules() if isinstance(m, nn.Linear)][-1]
