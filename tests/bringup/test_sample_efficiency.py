@@ -44,6 +44,15 @@ def test_reads_each_source_and_pools_sb3_by_episodes(tmp_path):
     curves: dict = {}
     se.read_eval(f'MF=1024:{ev}', curves)
     assert curves['MF'].points[0].online_steps == 1024 and curves['MF'].kind == 'model-free'
+    two = tmp_path / 'two'
+    _write(two / 'table.csv', [dict(planner='a', episodes=40, success_rate=0.0, route_completion=1.0,
+                                    infractions_per_km=9.0, return_mean=3.0),
+                               dict(planner='b', episodes=40, success_rate=5.0, route_completion=2.0,
+                                    infractions_per_km=8.0, return_mean=4.0)])
+    with pytest.raises(se.SourceError, match='name one'):
+        se.read_eval(f'X=1:{two}', curves)
+    se.read_eval(f'X=1:{two}#b', curves)
+    assert curves['X'].points[0].route_completion == 2.0
     [q] = se.read_sb3(str(sb3)).points
     assert q.episodes == 16 and q.success_rate == pytest.approx(12.5) and q.route_completion == pytest.approx(30.0)
 

@@ -11,7 +11,8 @@ Sources (all on the yardstick's evaluation starts, ``i2d_policy.evaluate``):
 - ``--i2d RUN[:prior=N][:label=NAME]``: a ``train_i2d`` run folder; its ``curve.csv`` rows that were
   evaluated. ``prior`` adds N online steps to every row: the recorded steps behind a world model the
   run started from (``world_model.init_from``), which are online experience too.
-- ``--eval 'LABEL=STEPS:DIR'``: one ``evaluate`` output folder (its ``table.csv``, one planner) of a
+- ``--eval 'LABEL=STEPS:DIR[#PLANNER]'``: one ``evaluate`` output folder (its ``table.csv``; PLANNER names
+  the row where it holds several) of a
   policy trained with STEPS online steps; rows with the same LABEL form one curve.
 - ``--sb3 RUN[:label=NAME]``: an ``sb3_baselines`` run folder; its budget evaluations (``curve.csv``,
   one row per scenario, averaged over the scenarios as the yardstick pools them).
@@ -103,15 +104,21 @@ def read_i2d(spec: str) -> Curve:
 
 
 def read_eval(spec: str, curves: dict[str, Curve]) -> None:
-    """'LABEL=STEPS:DIR': one evaluate folder's single planner row, added to LABEL's curve."""
+    """'LABEL=STEPS:DIR[#PLANNER]': one evaluate folder's planner row (the only one, or PLANNER's),
+    added to LABEL's curve."""
     if '=' not in spec or ':' not in spec.split('=', 1)[1]:
-        raise SourceError(f"--eval {spec!r}: expected 'LABEL=STEPS:DIR'")
+        raise SourceError(f"--eval {spec!r}: expected 'LABEL=STEPS:DIR[#PLANNER]'")
     label, rest = spec.split('=', 1)
     steps, folder = rest.split(':', 1)
+    folder, _, planner = folder.partition('#')
     path = Path(folder) / 'table.csv'
     rows = _rows(path)
-    if len(rows) != 1:
-        raise SourceError(f'{path}: {len(rows)} planners; --eval takes an evaluation of one policy')
+    if planner:
+        rows = [r for r in rows if r.get('planner') == planner]
+        if len(rows) != 1:
+            raise SourceError(f'{path}: no planner {planner!r} (or more than one)')
+    elif len(rows) != 1:
+        raise SourceError(f'{path}: {len(rows)} planners; name one: DIR#PLANNER')
     r = rows[0]
     curve = curves.setdefault(label, Curve(label, 'model-free'))
     curve.points.append(Point(int(steps), *(_num(r, k, path) for k in METRICS), episodes=int(r['episodes'])))
@@ -172,7 +179,7 @@ def plot(curves: list[Curve], path: Path, title: str = '') -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog='sample_efficiency', description=__doc__.split('\n\n')[0])
     ap.add_argument('--i2d', nargs='*', default=[], metavar='RUN[:prior=N][:label=NAME]')
-    ap.add_argument('--eval', nargs='*', default=[], metavar='LABEL=STEPS:DIR')
+    ap.add_argument('--eval', nargs='*', default=[], metavar='LABEL=STEPS:DIR[#PLANNER]')
     ap.add_argument('--sb3', nargs='*', default=[], metavar='RUN[:label=NAME]')
     ap.add_argument('--out', required=True, help='the picture (.png)')
     ap.add_argument('--table', default=None, help='the Markdown table (default: next to --out, .md)')
