@@ -55,6 +55,10 @@ def test_reads_each_source_and_pools_sb3_by_episodes(tmp_path):
     assert curves['X'].points[0].route_completion == 2.0
     [q] = se.read_sb3(str(sb3)).points
     assert q.episodes == 16 and q.success_rate == pytest.approx(12.5) and q.route_completion == pytest.approx(30.0)
+    with open(sb3 / 'curve.csv', 'a') as f:   # the run's own pooled row wins
+        f.write('4096,all,16,10.0,31.0,4.0,250.0\n')
+    [q] = se.read_sb3(str(sb3)).points
+    assert (q.episodes, q.success_rate, q.route_completion) == (16, 10.0, 31.0)
 
 
 def test_main_writes_the_picture_and_table(tmp_path, capsys):

@@ -125,7 +125,8 @@ def read_eval(spec: str, curves: dict[str, Curve]) -> None:
 
 
 def read_sb3(spec: str) -> Curve:
-    """An SB3 run's budget evaluations, pooled over scenarios (each scenario weighted by its episodes)."""
+    """An SB3 run's budget evaluations: its pooled row ('all') where there is one, else its scenario
+    rows pooled (each weighted by its episodes)."""
     folder, opts = _options(spec)
     path = Path(folder) / 'curve.csv'
     by_steps: dict[int, list[dict[str, str]]] = {}
@@ -133,6 +134,12 @@ def read_sb3(spec: str) -> Curve:
         by_steps.setdefault(int(r['online_steps']), []).append(r)
     curve = Curve(opts.get('label', f'SB3 ({Path(folder).name})'), 'model-free')
     for steps, rows in sorted(by_steps.items()):
+        pooled_row = [r for r in rows if r.get('scenario') == 'all']   # the run's own pooled row, where it wrote one
+        if pooled_row:
+            r = pooled_row[-1]
+            curve.points.append(Point(steps, *(_num(r, k, path) for k in METRICS), episodes=int(r['episodes']),
+                                      note='pooled by the run'))
+            continue
         n = [int(r['episodes']) for r in rows]
         total = sum(n)
         pooled = [sum(_num(r, k, path) * e for r, e in zip(rows, n)) / total for k in METRICS]
