@@ -438,7 +438,9 @@ def cpu() -> I2DConfig:
     experience when comparing), 400 world-model steps on the first data and 300 per iteration after,
     128 PPO iterations of 8 x 16 imagined steps (16 384) per iteration, imagined episodes ended with
     the termination head's output as trained (imagination.termination 'sample_head': the calibrated
-    probability ended them 3-6x less often than the recorded episodes ended, docs/results.md); the DPA of train_dpa's e2e
+    probability ended them 3-6x less often than the recorded episodes ended, docs/results.md), the
+    world model trained on the plans (world_model.trajectory 'plan', what imagination conditions it
+    on; on driven paths it takes a plan as executed exactly); the DPA of train_dpa's e2e
     preset (P = 3, K = 10); the yardstick's evaluation (ten paper scenarios, seed 1, 4 episodes)
     after every iteration."""
     from i2d_sim_bridge.scenarios import PAPER_SCENARIOS
@@ -452,7 +454,7 @@ def cpu() -> I2DConfig:
                             policy_after_online=0),
         collect=CollectConfig(scenarios=scenarios),
         world_model=WorldModelStageConfig(preset='latent', model='latent', batch_size=16, warmup_steps=20, threads=2,
-                                          eval_every=100, ckpt_every=25,
+                                          eval_every=100, ckpt_every=25, trajectory='plan',
                                           init_from=str(shipped_model_file('models/latent_default.pt'))),
         dpa=dpa, imagination=ImaginationConfig(episode_length=16, termination='sample_head'),
         evaluate=EvalStageConfig(every=1, scenarios=scenarios, seeds=(1,), episodes=4, envs=4),
