@@ -311,6 +311,12 @@ def expected_subscriptions(args) -> list[tuple[str, str]]:
     return pairs
 
 
+def expected_publications(args) -> list[tuple[str, str]]:
+    """(topic, publishing node) pairs of the lockstep loop: each tick waits on all of them."""
+    planner = 'dpa_policy' if getattr(args, 'planner', 'rule') == 'dpa' else 'rule_planner'
+    return [('odom', 'sim_bridge'), ('sim/status', 'sim_bridge'), ('plan', planner), ('cmd', 'pid_follower')]
+
+
 BRIDGE_TOPICS = ('camera/image_raw', 'camera/camera_info', 'odom', 'sim/status', 'sim/traffic', 'clock')
 
 
@@ -465,7 +471,8 @@ def main(argv=None) -> int:
     roads: dict = {}   # the scenario's road, for the top-down pictures
     try:
         t0 = time.monotonic()
-        client.wait_connected(expected_subscriptions(args), args.connect_timeout)
+        client.wait_connected(expected_subscriptions(args), args.connect_timeout,
+                              publications=expected_publications(args))
         print(f'drive: graph connected in {time.monotonic() - t0:.1f} s', flush=True)
         for i, seed in enumerate(episode_seeds(args)):
             try:
@@ -481,9 +488,14 @@ def main(argv=None) -> int:
                     interrupted.append(cut)
                 print(f'drive: {exc.name} exited with code {exc.returncode} in episode {i + 1} '
                       f'(seed {seed}); restarting it ({respawned[exc.name]} of {args.respawn})', flush=True)
+                # a killed node's endpoints stay in the graph until its DDS lease runs out: only
+                # the new process's own endpoints show that it rejoined
+                topics = {t for t, _ in expected_subscriptions(args) + expected_publications(args)}
+                stale = client.endpoint_gids(exc.name, topics)
                 stack.restart(exc.name)
                 t0 = time.monotonic()
-                client.wait_connected(expected_subscriptions(args), args.connect_timeout)
+                client.wait_connected(expected_subscriptions(args), args.connect_timeout,
+                                      publications=expected_publications(args), stale_gids=stale, settle=1.0)
                 print(f'drive: {exc.name} rejoined the graph in {time.monotonic() - t0:.1f} s; '
                       f'episode {i + 1} is not counted, the next one runs', flush=True)
                 continue

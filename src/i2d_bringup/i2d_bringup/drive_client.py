@@ -160,25 +160,45 @@ class DriveClient(Node):
         if self.stack is not None:
             self.stack.check()
 
-    def wait_connected(self, pairs, timeout: float) -> None:
-        """Wait until every (topic, node) subscription exists and sim/reset is served."""
+    def wait_connected(self, pairs, timeout: float, publications=(), stale_gids=frozenset(),
+                       settle: float = 0.5) -> None:
+        """Wait until every (topic, node) subscription of ``pairs`` and publisher of ``publications``
+        exists and sim/reset is served. Endpoints whose GID is in ``stale_gids`` do not count: a node
+        killed outright leaves its endpoints in the graph until its DDS lease runs out, so after a
+        restart only the new process's endpoints show it rejoined (:meth:`endpoint_gids`)."""
         deadline = time.monotonic() + timeout
-        missing = list(pairs)
+        missing = list(pairs) + list(publications)
+
+        def present(infos, node):
+            return any(i.node_name == node and tuple(i.endpoint_gid) not in stale_gids for i in infos)
+
         while time.monotonic() < deadline:
             self._spin(0.05)
-            missing = [(t, n) for t, n in pairs if n not in {
-                i.node_name for i in self.get_subscriptions_info_by_topic(self._resolve(t))}]
+            missing = [(t, n) for t, n in pairs
+                       if not present(self.get_subscriptions_info_by_topic(self._resolve(t)), n)]
+            missing += [(t, n) for t, n in publications
+                        if not present(self.get_publishers_info_by_topic(self._resolve(t)), n)]
             if not missing and self.reset_client.service_is_ready() and (
                     self.imagine_client is None or self.imagine_client.service_is_ready()):
                 # Endpoints are in the graph; give the last matches one announcement period.
-                settle = time.monotonic() + 0.5
-                while time.monotonic() < settle:
+                end = time.monotonic() + settle
+                while time.monotonic() < end:
                     self._spin(0.05)
                 return
         imagine = ('' if self.imagine_client is None else
                    f', {IMAGINE_SERVICE} ready: {self.imagine_client.service_is_ready()}')
-        raise GraphTimeout(f'graph not connected after {timeout:.0f} s; missing subscriptions '
+        raise GraphTimeout(f'graph not connected after {timeout:.0f} s; missing endpoints (topic, node) '
                            f'{missing}, sim/reset ready: {self.reset_client.service_is_ready()}{imagine}')
+
+    def endpoint_gids(self, node: str, topics) -> frozenset:
+        """GIDs of ``node``'s publishers and subscriptions on ``topics`` as the graph shows them now."""
+        gids = set()
+        for t in topics:
+            name = self._resolve(t)
+            for i in self.get_subscriptions_info_by_topic(name) + self.get_publishers_info_by_topic(name):
+                if i.node_name == node:
+                    gids.add(tuple(i.endpoint_gid))
+        return frozenset(gids)
 
     def _resolve(self, topic: str) -> str:
         return self.resolve_topic_name(topic)
