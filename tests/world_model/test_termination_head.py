@@ -63,6 +63,38 @@ def test_clips_with_episode_ends_and_padded_starts(bag):
     assert item['terminations'].shape == (H,) and item['terminations'].dtype == torch.float32
 
 
+def test_padded_ends_hold_the_crashes_sooner_than_h_steps_ahead_as_absorbing_ends(bag):
+    full = D.BagClipDataset(bag, cache_dir=None, episode_ends=True, pad_start=True)
+    padded = D.BagClipDataset(bag, cache_dir=None, episode_ends=True, pad_start=True, pad_end=True)
+    # every step of a terminated episode starts a clip (20 and 13 steps); the truncated one is as before
+    by_episode = {e: sum(1 for b, t in padded.index if padded.steps[b].episode[t] == e) for e in (1, 2, 3)}
+    assert by_episode == {1: 20, 2: 17 - H, 3: 13}
+    assert set(full.index) <= set(padded.index)
+    for i in range(len(full)):      # the clips both have are the same clips
+        a, b = full.clip(i), padded.clip(padded.index.index(full.index[i]))
+        assert np.array_equal(a['stamps'], b['stamps']) and np.array_equal(a['terminations'], b['terminations'])
+        np.testing.assert_allclose(a['rewards'], b['rewards'])
+    # positives: from the terminal step on, in every clip that reaches it: 1 + ... + H per episode
+    assert full.terminal_steps() == 2 and padded.terminal_steps() == 2 * H * (H + 1) // 2
+    s = padded.steps[0]
+    for i, (_, t) in enumerate(padded.index):
+        c = padded.clip(i)
+        e = int(padded._last[0][t])
+        n_real = min(H, e - t)
+        if c['episode'] == 2 or e - t > H:     # truncated, or its end beyond the clip: no positive
+            assert not c['terminations'].any()
+        else:                                  # terminated in future step e - t, and after it
+            assert c['terminations'].tolist() == [0.0] * (n_real - 1) + [1.0] * (H - n_real + 1)
+        if t + H > e:               # padded: the final tick's frame repeats, no reward after the end
+            assert c['episode'] in (1, 3) and s.terminated[e]
+            assert (c['stamps'][-(t + H - e) - 1:] == s.stamp[e]).all()
+            assert all(np.array_equal(f, c['frames'][-1]) for f in c['frames'][-(t + H - e) - 1:])
+            assert (c['rewards'][n_real:] == 0).all() and c['rewards'][n_real - 1] < 0   # the collision's step
+            assert c['terminations'][n_real - 1] == 1.0
+    last = padded.clip(max(i for i, (_, t) in enumerate(padded.index) if padded.steps[0].episode[t] == 3))
+    assert last['terminations'].tolist() == [1.0] * H and last['rewards'][0] < 0
+
+
 def test_loss_has_the_termination_term_and_head_loss_matches_it(tiny_cfg, batch_factory, randomize):
     model = randomize(DiffDreamer(tiny_cfg), scale=0.1)
     batch = batch_factory(tiny_cfg, b=3)

@@ -209,6 +209,9 @@ class WorldModelStageConfig:
     """What a clip is conditioned on: 'driven' (the recorded path) or 'plan' (train_world_model --trajectory)."""
     traj_dropout: float = -1.0
     """Probability of a clip without its trajectory (classifier-free guidance); < 0 = the preset's."""
+    pad_end: bool = False
+    """Also train on the clips that run past a terminated episode's end, as an absorbing end
+    (train_world_model --pad-end): the crashes sooner than H steps ahead reach the termination head."""
 
     def check(self) -> None:
         from i2d_world_model import config as C
@@ -1024,7 +1027,8 @@ def world_model_args(run: Run, steps: int, resume: bool):
                 grad_clip=w.grad_clip, steps=int(steps), val_episodes=w.val_episodes, log_every=w.log_every,
                 eval_every=w.eval_every, ckpt_every=w.ckpt_every, seed=run.cfg.run.seed, device=w.device,
                 threads=w.threads, resume=resume, init_from='' if resume else w.init_from, plan_warp=w.plan_warp,
-                trajectory=w.trajectory, traj_dropout=w.traj_dropout, tensorboard=run.cfg.run.tensorboard)
+                trajectory=w.trajectory, traj_dropout=w.traj_dropout, pad_end=w.pad_end,
+                tensorboard=run.cfg.run.tensorboard)
 
 
 def world_model_step(run: Run) -> int:

@@ -36,6 +36,14 @@ Alignment (NOTES.md section 5, at the policy-step spacing):
   recorded from its start (tick 0); the missing past frames repeat the episode's first frame, as
   SimPolicyEnv's windows do at an episode's start. Without it an episode needs P+1+H steps to give
   a clip at all, and the quickest collisions (test_traffic: 11-13 steps) never appear.
+- Crashes sooner than H steps ahead (`pad_end=True`): clips may also run past the final tick of an
+  episode that *terminated* (collision, off-road) at step e < t+H. Their future rows after e repeat
+  the final tick's frame (the trajectory stays the plan of step t; a 'driven' path stays at the
+  final pose), their rewards after e are 0 and their terminations are 1 from step e on: the end is
+  absorbing, as imagination treats it (an imagined episode stops at its first end). Without it no
+  clip holds a crash in the first H steps after a step t, and a learning policy's quick exits from
+  the road (half of a random DPA's episodes end within 10 steps) never reach the termination head.
+  Truncated episodes (time limit, route end) are never padded: nothing ended there.
 
 Loading: each bag is decoded once into `<cache_dir>/<bag name>-<key>.npz` (plan_due frames uint8 at
 the recorded size, plans, poses, rewards, episode ids, ticks, stamps); the key hashes the bag's file sizes
@@ -289,13 +297,15 @@ class BagClipDataset(Dataset):
             last frame is the final tick's; the termination head's positives; module docstring).
         pad_start: also the clips starting at an episode's first P steps, the past padded with the
             episode's first frame (module docstring).
+        pad_end: also the clips whose future runs past a terminated episode's final tick, padded
+            with it as an absorbing end (module docstring; implies `episode_ends`).
     """
 
     def __init__(self, bags: str | os.PathLike | Sequence[str | os.PathLike], past_frames: int = 5,
                  horizon: int = 9, size: tuple[int, int] | None = None,
                  cache_dir: str | os.PathLike | None = 'auto', stride: int = 1,
                  episodes: set[tuple[str, int]] | None = None, trajectory: str = 'plan',
-                 episode_ends: bool = False, pad_start: bool = False):
+                 episode_ends: bool = False, pad_start: bool = False, pad_end: bool = False):
         if trajectory not in TRAJECTORY_SOURCES:
             raise ValueError(f'trajectory must be one of {TRAJECTORY_SOURCES}, got {trajectory!r}')
         self.trajectory_source = trajectory
@@ -309,7 +319,8 @@ class BagClipDataset(Dataset):
             if cache_dir == 'auto':
                 cache_dir = (bag_list[0].parent / '.wm_cache') if bag_list else None
         self.past_frames, self.horizon, self.size = past_frames, horizon, size
-        self.episode_ends, self.pad_start = bool(episode_ends), bool(pad_start)
+        self.episode_ends, self.pad_start = bool(episode_ends) or bool(pad_end), bool(pad_start)
+        self.pad_end = bool(pad_end)
         self.steps: list[BagSteps] = []
         self.skipped: list[str] = []
         self.cache_hits = 0
@@ -328,10 +339,12 @@ class BagClipDataset(Dataset):
                 continue
             self.steps.append(steps)
         self._first = [episode_segments(s) for s in self.steps]  # per bag: each row's episode's first row
+        self._last = [episode_last_rows(s, f) for s, f in zip(self.steps, self._first)]
         self.index: list[tuple[int, int]] = []  # (bag, policy step t)
         for b, s in enumerate(self.steps):
             for t in valid_clip_starts(s, past_frames, horizon, need_poses=trajectory == 'driven',
-                                       episode_ends=self.episode_ends, pad_start=self.pad_start)[::stride]:
+                                       episode_ends=self.episode_ends, pad_start=self.pad_start,
+                                       pad_end=self.pad_end)[::stride]:
                 if episodes is None or (s.name, int(s.episode[t])) in episodes:
                     self.index.append((b, int(t)))
 
@@ -342,19 +355,41 @@ class BagClipDataset(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def rows(self, b: int, t: int) -> np.ndarray:
+        """(P+1+H,) rows of bag b behind the clip at step t, with the padded start and end."""
+        rows = (clip_rows(self.steps[b], t, self.past_frames, self.horizon, self._first[b]) if self.pad_start
+                else np.arange(t - self.past_frames, t + self.horizon + 1))
+        return np.minimum(rows, self._last[b][t]) if self.pad_end else rows
+
+    def terminations(self, b: int, t: int) -> np.ndarray:
+        """(H,) float32 termination targets of the clip at step t of bag b (1: the episode has
+        terminated by that future step; with pad_end the end is absorbing)."""
+        s, H = self.steps[b], self.horizon
+        if not self.pad_end:
+            return s.terminated[t + 1:t + H + 1].astype(np.float32)
+        e = int(self._last[b][t])
+        return ((np.arange(t + 1, t + H + 1) >= e) & bool(s.terminated[e])).astype(np.float32)
+
+    def terminal_steps(self) -> int:
+        """(clip, future step) pairs whose target is 'terminated' (the termination head's positives)."""
+        return int(sum(self.terminations(b, t).sum() for b, t in self.index))
+
     def clip(self, i: int) -> dict[str, np.ndarray]:
         """Numpy clip i with its provenance: frames (F, h, w, 3), trajectory (of the dataset's source),
         plan, driven (None without poses), rewards, terminations (H,) float32 0/1, stamps, episode, bag, t
         (the index of its step t in the bag's BagSteps)."""
         b, t = self.index[i]
         s = self.steps[b]
-        P, H = self.past_frames, self.horizon
-        sl = clip_rows(s, t, P, H, self._first[b]) if self.pad_start else slice(t - P, t + H + 1)
-        driven = driven_waypoints(s.poses[t:t + H + 1]) if s.has_pose[t:t + H + 1].all() else None
+        H = self.horizon
+        sl = self.rows(b, t)
+        fut = sl[-(H + 1):]   # rows of steps t .. t+H (the final tick repeated past a padded end)
+        driven = driven_waypoints(s.poses[fut]) if s.has_pose[fut].all() else None
         traj = driven if self.trajectory_source == 'driven' else s.plans[t]
+        n_real = int(np.sum(np.arange(t, t + H) < self._last[b][t])) if self.pad_end else H
+        rewards = np.zeros(H, np.float32)
+        rewards[:n_real] = s.rewards[t:t + n_real]
         return {'frames': resize_frames(s.frames[sl], self.size), 'trajectory': traj, 'plan': s.plans[t],
-                'driven': driven, 'rewards': s.rewards[t:t + H],
-                'terminations': s.terminated[t + 1:t + H + 1].astype(np.float32), 'stamps': s.stamp[sl],
+                'driven': driven, 'rewards': rewards, 'terminations': self.terminations(b, t), 'stamps': s.stamp[sl],
                 'episode': int(s.episode[t]), 'bag': s.name, 't': t}
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
@@ -380,6 +415,16 @@ def episode_segments(s: BagSteps) -> np.ndarray:
     return first
 
 
+def episode_last_rows(s: BagSteps, first: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int64: the row index where each row's episode ends in the bag (its last row)."""
+    first = episode_segments(s) if first is None else first
+    last = np.arange(len(s), dtype=np.int64)
+    for j in range(len(s) - 2, -1, -1):
+        if first[j + 1] == first[j]:
+            last[j] = last[j + 1]
+    return last
+
+
 def clip_rows(s: BagSteps, t: int, past_frames: int, horizon: int, first: np.ndarray) -> np.ndarray:
     """(P+1+H,) row indices of the clip at t, rows before its episode's first one replaced by that
     one (the padded start; `first` from episode_segments)."""
@@ -387,28 +432,39 @@ def clip_rows(s: BagSteps, t: int, past_frames: int, horizon: int, first: np.nda
 
 
 def valid_clip_starts(s: BagSteps, past_frames: int, horizon: int, need_poses: bool = False,
-                      episode_ends: bool = False, pad_start: bool = False) -> np.ndarray:
+                      episode_ends: bool = False, pad_start: bool = False, pad_end: bool = False) -> np.ndarray:
     """Policy steps t whose clip t-P .. t+H lies in one episode with every frame, plan_t and rewards
     (and, with need_poses, the poses of t .. t+H). episode_ends: the last step's reward window may
     end at the episode's final tick instead of the next plan_due one. pad_start: t may be one of an
-    episode's first P steps (the past padded with its first frame), if its first row is tick 0."""
+    episode's first P steps (the past padded with its first frame), if its first row is tick 0.
+    pad_end: the clip may run past the final tick e < t+H of an episode that terminated (t < e),
+    the rows after e repeating e (implies episode_ends)."""
     P, H = past_frames, horizon
     n = len(s)
     first = episode_segments(s)
+    last = episode_last_rows(s, first)
+    episode_ends = episode_ends or pad_end
     starts = []
-    for t in range(0 if pad_start else P, n - H):
+    for t in range(0 if pad_start else P, n if pad_end else n - H):
         rows = np.arange(t - P, t + H + 1)
         if pad_start and t - P < first[t]:
             if s.tick[first[t]] != 0:
                 continue  # the episode's start was not recorded: nothing to pad with
             rows = clip_rows(s, t, P, H, first)
+        e = int(last[t])
+        padded = pad_end and t + H > e
+        if padded:
+            if not (t < e and s.terminated[e]):
+                continue  # only a terminated episode's end is absorbing; t itself needs a next step
+            rows = np.minimum(rows, e)
         if rows[0] < 0 or not np.all(first[rows] == first[t]):
             continue  # crosses an episode boundary (or a reset inside one episode id)
         sl = rows
-        last_ok = s.reward_complete[t + H - 1] or (episode_ends and s.ends_episode[t + H - 1])
-        if not (s.has_frame[sl].all() and s.has_plan[t] and s.reward_complete[t:t + H - 1].all() and last_ok):
+        k = min(t + H, e) - 1   # the clip's last real step: its reward window may end the episode
+        last_ok = s.reward_complete[k] or (episode_ends and s.ends_episode[k])
+        if not (s.has_frame[sl].all() and s.has_plan[t] and s.reward_complete[t:k].all() and last_ok):
             continue
-        if need_poses and not s.has_pose[t:t + H + 1].all():
+        if need_poses and not s.has_pose[rows[-(H + 1):]].all():
             continue
         starts.append(t)
     return np.array(starts, dtype=np.int64)

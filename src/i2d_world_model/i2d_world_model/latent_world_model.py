@@ -246,9 +246,8 @@ class LatentClips(torch.utils.data.Dataset):
     Same clips, same order, same 'frames' as the wrapped dataset."""
 
     def __init__(self, ds, model: LatentWorldModel, batch: int = 256):
-        from .dataset import clip_rows, resize_frames
+        from .dataset import resize_frames
         self.ds = ds
-        self._clip_rows = clip_rows
         self.latents = []
         for s in ds.steps:
             frames = torch.from_numpy(np.ascontiguousarray(resize_frames(s.frames, ds.size).transpose(0, 3, 1, 2)))
@@ -267,10 +266,7 @@ class LatentClips(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         item = self.ds[i]
         b, t = self.ds.index[i]
-        P, H = self.ds.past_frames, self.ds.horizon
-        rows = (self._clip_rows(self.ds.steps[b], t, P, H, self.ds._first[b]) if self.ds.pad_start
-                else slice(t - P, t + H + 1))
-        item['latents'] = self.latents[b][rows]
+        item['latents'] = self.latents[b][torch.from_numpy(self.ds.rows(b, t))]
         return item
 
 

@@ -154,6 +154,10 @@ class Args:
     pad_start: bool = True
     """Also train on the clips that start at an episode's first P steps, the past padded with its
     first frame as SimPolicyEnv pads its windows (the quickest collisions need it)."""
+    pad_end: bool = False
+    """Also train on the clips whose future runs past a terminated episode's final tick, padded with
+    it as an absorbing end (dataset.py): the crashes sooner than H steps after a step, most of a
+    learning policy's (half of a random DPA's episodes end within 10 steps)."""
     termination_pos_weight: float = -1.0
     """BCE weight of the terminal steps (loss.termination_pos_weight); <= 0 = the square root of the
     training set's ratio of other steps to terminal ones (on held-out drives it found as many
@@ -316,7 +320,7 @@ def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagCl
     """(train, held-out, description): held out by bag (--val-bags) or by the last N episodes."""
     common = dict(past_frames=cfg.past_frames, horizon=cfg.horizon, size=(cfg.frame_shape[1], cfg.frame_shape[2]),
                   cache_dir=cache_dir, stride=args.stride, trajectory=args.trajectory,
-                  episode_ends=args.episode_ends, pad_start=args.pad_start)
+                  episode_ends=args.episode_ends, pad_start=args.pad_start, pad_end=args.pad_end)
     full = BagClipDataset(args.bags, **common)
     keys = full.episode_keys()
     if not keys:
@@ -343,7 +347,7 @@ def split_dataset(args: Args, cfg: C.WorldModelConfig, cache_dir) -> tuple[BagCl
 
 def terminal_steps(ds: BagClipDataset) -> int:
     """(clip, future step) pairs of the dataset whose episode terminated in that step."""
-    return int(sum(ds.steps[b].terminated[t + 1:t + ds.horizon + 1].sum() for b, t in ds.index))
+    return ds.terminal_steps()
 
 
 def sample_picture(model: WorldModelBase, val: BagClipDataset, n: int, path: Path,
