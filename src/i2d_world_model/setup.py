@@ -12,6 +12,7 @@ setup(
         # the world model `diffdreamer` serves by default and the latent model for imagination at
         # stride 1 (models/README.md: how they were trained)
         ('share/' + package_name + '/models', ['models/diffdreamer_default.pt', 'models/latent_default.pt',
+                                               'models/latent_paper10.pt',
                                                'models/README.md']),
     ],
     install_requires=['setuptools'],

@@ -433,19 +433,20 @@ def paper() -> I2DConfig:
 
 
 def cpu() -> I2DConfig:
-    """A run this project's 2-core CPU finishes in about 1.5 hours (docs/algorithm1.md): 4 iterations
+    """A run this project's 2-core CPU finishes in about 1 hour (docs/algorithm1.md): 4 iterations
     of 1000 online steps over the ten paper scenarios, the latent world model (preset `latent`,
     latent_world_model.py: imagination ~5x the simulator's policy steps/s, where the pixel
     DiffDreamer is 10x slower than the simulator) warm-started from the shipped
-    ``latent_default.pt`` (trained on 3 814 recorded rule-planner frames: count them as online
-    experience when comparing), 400 world-model steps on the first data and 300 per iteration after,
-    128 PPO iterations of 8 x 16 imagined steps (16 384) per iteration, imagined episodes ended with
-    the termination head's output as trained (imagination.termination 'sample_head': the calibrated
-    probability ended them 3-6x less often than the recorded episodes ended, docs/results.md), the
-    world model trained on the plans (world_model.trajectory 'plan', what imagination conditions it
-    on; on driven paths it takes a plan as executed exactly); the DPA of train_dpa's e2e
-    preset (P = 3, K = 10); the yardstick's evaluation (ten paper scenarios, seed 1, 4 episodes)
-    after every iteration."""
+    ``latent_paper10.pt`` (the ten scenarios' looks; trained on 8 519 distinct recorded online
+    steps: count them as online experience when comparing, models/README.md), 400 world-model
+    steps on the first data and 300 per iteration after, with the clips that run past a crash as
+    absorbing ends (world_model.pad_end: the crashes sooner than H steps ahead, most of a learning
+    DPA's, reach the termination head), trained on the plans (world_model.trajectory 'plan', what
+    imagination conditions it on); 128 PPO iterations of 8 x 16 imagined steps (16 384) per
+    iteration in imagined episodes of up to 64 steps (16 made the DPA crash more, docs/results.md
+    section 6), ended with the termination head's output as trained (imagination.termination
+    'sample_head'); the DPA of train_dpa's e2e preset (P = 3, K = 10); the yardstick's evaluation
+    (ten paper scenarios, seed 1, 4 episodes) after every iteration."""
     from i2d_sim_bridge.scenarios import PAPER_SCENARIOS
     from i2d_world_model.checkpoint import shipped_model_file
 
@@ -457,9 +458,9 @@ def cpu() -> I2DConfig:
                             policy_after_online=0),
         collect=CollectConfig(scenarios=scenarios),
         world_model=WorldModelStageConfig(preset='latent', model='latent', batch_size=16, warmup_steps=20, threads=2,
-                                          eval_every=100, ckpt_every=25, trajectory='plan',
-                                          init_from=str(shipped_model_file('models/latent_default.pt'))),
-        dpa=dpa, imagination=ImaginationConfig(episode_length=16, termination='sample_head'),
+                                          eval_every=100, ckpt_every=25, trajectory='plan', pad_end=True,
+                                          init_from=str(shipped_model_file('models/latent_paper10.pt'))),
+        dpa=dpa, imagination=ImaginationConfig(episode_length=64, termination='sample_head'),
         evaluate=EvalStageConfig(every=1, scenarios=scenarios, seeds=(1,), episodes=4, envs=4),
         run=RunConfig(out_dir='runs/i2d-cpu', keep_every=1))
 
